@@ -1,4 +1,4 @@
-"""Figures of a run: energy, temperature and acceptance by epoch (PNG, headless)."""
+"""Figures of runs (PNG, headless): offline energy curves; online COM, staircase and ramp plots."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import warnings
 
 import numpy as np
 
-from mjx_biped import sa
+from mjx_biped import kinematics, model, sa
 
 
 def read_metrics(path: str | pathlib.Path) -> dict[str, np.ndarray]:
@@ -23,12 +23,18 @@ def read_metrics(path: str | pathlib.Path) -> dict[str, np.ndarray]:
     return cols
 
 
-def training_curves(metrics_csv: str | pathlib.Path, out_png: str | pathlib.Path, title: str = "") -> None:
-    """Best energy (median, interquartile band, best chain), current energy, T and worse-move acceptance by epoch."""
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    return plt
+
+
+def training_curves(metrics_csv: str | pathlib.Path, out_png: str | pathlib.Path, title: str = "") -> None:
+    """Best energy (median, interquartile band, best chain), current energy, T and worse-move acceptance by epoch."""
+    plt = _pyplot()
 
     m = read_metrics(metrics_csv)
     if not m:
@@ -56,3 +62,68 @@ def training_curves(metrics_csv: str | pathlib.Path, out_png: str | pathlib.Path
     fig.suptitle(title or f"{best.shape[1]} chains")
     fig.savefig(out_png, dpi=110)
     plt.close(fig)
+
+
+def _by_group(names: list[str]) -> dict[str, list[int]]:
+    groups: dict[str, list[int]] = {}
+    for i, n in enumerate(names):
+        groups.setdefault(n, []).append(i)
+    return groups
+
+
+def online_figures(records: dict[str, np.ndarray], names: list[str], out_dir: str | pathlib.Path,
+                   delta_c: float, dt: float = 0.004) -> None:
+    """The paper's online figures from a run's trajectory samples (``[T, R, ...]``).
+
+    ``com.png``: the ground COM in the left sole frame with the support square
+    (Figs. 7, 10, 13, 15), one panel per perturbation group; ``staircase.png``:
+    the moving joint's network output against its staircase target (Fig. 8);
+    ``ramp.png``: that output against the joint's set-point and position,
+    whose lag is the Δc ramp (Fig. 11).  The first robot of each group is drawn
+    in the last two.
+    """
+    from mjx_biped.balance import NET_JOINTS
+
+    plt = _pyplot()
+    out_dir = pathlib.Path(out_dir)
+    groups = _by_group(names)
+    t = records["cycle"] * dt  # [T, R]
+    target = records["target"]  # [T, R, 8]
+    j = int(np.argmax(np.ptp(target[:, 0], axis=0)))  # the net joint the motion moves
+    joint = model.JOINT_NAMES.index(NET_JOINTS[j])
+    square = np.vstack([kinematics.support_polygon(), kinematics.support_polygon()[:1]])
+
+    fig, axes = plt.subplots(1, len(groups), figsize=(4.2 * len(groups), 4.2), squeeze=False,
+                             constrained_layout=True)
+    for ax, (name, idx) in zip(axes[0], groups.items()):
+        ax.plot(square[:, 1], square[:, 0], "k--", lw=1, label="support limit ±0.085 m")
+        for i in idx:
+            ax.plot(records["com"][:, i, 1], records["com"][:, i, 0], lw=0.8, alpha=0.8)
+        ax.set_title(name)
+        ax.set_xlabel("COM y (m), left sole frame")
+        ax.set_aspect("equal", adjustable="datalim")
+    axes[0, 0].set_ylabel("COM x (m)")
+    axes[0, 0].legend(loc="lower left", fontsize="small")
+    fig.suptitle("COM in the ground plane (each line a robot)")
+    fig.savefig(out_dir / "com.png", dpi=110)
+    plt.close(fig)
+
+    for fname, title, series in (
+            ("staircase.png", "network output and its staircase target",
+             lambda i: [("target", target[:, i, j], "k-"), ("network output (accepted)", records["output"][:, i, j], "C0-")]),
+            ("ramp.png", f"output, set-point (ramp of Δc = {delta_c:g} rad/cycle) and joint",
+             lambda i: [("network output (accepted)", records["output"][:, i, j], "C0-"),
+                        ("set-point", records["command"][:, i, joint], "C1--"),
+                        ("joint position", records["joints"][:, i, joint], "C2-")])):
+        fig, axes = plt.subplots(len(groups), 1, figsize=(7, 2.6 * len(groups)), squeeze=False, sharex=True,
+                                 constrained_layout=True)
+        for ax, (name, idx) in zip(axes[:, 0], groups.items()):
+            for label, y, style in series(idx[0]):
+                ax.plot(t[:, idx[0]], y, style, lw=1.2, label=label)
+            ax.set_title(f"{name}: {NET_JOINTS[j]}, robot {idx[0]}", fontsize="medium")
+            ax.set_ylabel("rad")
+        axes[0, 0].legend(loc="best", fontsize="small")
+        axes[-1, 0].set_xlabel("simulated time (s)")
+        fig.suptitle(title)
+        fig.savefig(out_dir / fname, dpi=110)
+        plt.close(fig)

@@ -1,0 +1,122 @@
+"""Perturbations of the paper's Section 4.2 as MJX model-field overrides.
+
+Two perturbations, both traced values so one compiled program runs clean,
+tilted and loaded robots side by side (``vmap`` over the robots with
+``in_axes``, as MuJoCo Playground's domain randomisation does):
+
+- a floor tilted by ``tilt`` rad about X, done exactly by rotating gravity: in
+  the floor's frame gravity is ``g·(0, −sin tilt, −cos tilt)``, so the floor's
+  +y side is the higher one and "downhill" is −y (the robot's right);
+- a solid sphere (paper: radius 0.1 m, 4.189 kg) fixed at the end of the right
+  forearm: the forearm body's mass, centre of mass and principal inertia are
+  replaced by those of forearm + sphere, and the subtree masses of its
+  ancestors grow by the same amount.
+
+The body's ``*_invweight0`` (only used to scale contact softness) keep their
+nominal values.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+LOADED_BODY = "right_radius"
+LOAD_SITE = "right_hand"
+SPHERE_RADIUS = 0.1
+# Paper: a 0.1 m sphere of the body's density (1000 kg/m^3): 4.189 kg.
+PAPER_ADDED_MASS = float(4.0 / 3.0 * np.pi * SPHERE_RADIUS ** 3 * 1000.0)
+PAPER_TILT = float(np.deg2rad(1.0))
+
+
+class Perturbation(NamedTuple):
+    """Per-robot perturbation (traced; leading robot axis when batched).
+
+    Attributes:
+      tilt: floor tilt about X (rad); 0 = flat.
+      added_mass: mass of the sphere on the right forearm (kg); 0 = none.
+    """
+
+    tilt: jax.Array
+    added_mass: jax.Array
+
+
+def make(tilt_deg=0.0, added_mass=0.0) -> Perturbation:
+    return Perturbation(jnp.deg2rad(jnp.asarray(tilt_deg, jnp.float32)), jnp.asarray(added_mass, jnp.float32))
+
+
+def gravity(tilt: jax.Array, g: float = 9.81) -> jax.Array:
+    """Gravity ``[3]`` in the frame of a floor tilted by ``tilt`` about X."""
+    return g * jnp.stack([jnp.zeros_like(tilt), -jnp.sin(tilt), -jnp.cos(tilt)])
+
+
+@dataclasses.dataclass(frozen=True)
+class Overrides:
+    """Builds ``apply(mx, p) -> mx`` and the ``in_axes`` to vmap it with.
+
+    The geometry of the load (where the sphere sits in the forearm's inertial
+    frame) is read once from the MjModel; only masses are traced.
+    """
+
+    body: int
+    ancestors: tuple[int, ...]  # bodies whose subtree contains ``body`` (incl. it)
+    offset: float  # distance of the sphere's centre from the body's COM (m)
+    direction: tuple[float, float, float]  # unit vector from COM to sphere, body frame
+    axis: int  # the principal axis of the body's inertial frame along ``direction``
+    g: float
+
+    @classmethod
+    def of(cls, m: mujoco.MjModel) -> Overrides:
+        body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, LOADED_BODY)
+        site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, LOAD_SITE)
+        if body < 0 or site < 0 or m.site_bodyid[site] != body:
+            raise ValueError(f"the model needs a body {LOADED_BODY!r} with a site {LOAD_SITE!r}")
+        r = np.zeros(9)
+        mujoco.mju_quat2Mat(r, m.body_iquat[body])
+        local = r.reshape(3, 3).T @ (m.site_pos[site] - m.body_ipos[body])
+        axis = int(np.argmax(np.abs(local)))
+        if np.abs(np.delete(local, axis)).max() > 1e-9:
+            raise ValueError(f"site {LOAD_SITE!r} must lie on a principal axis of {LOADED_BODY!r}")
+        ancestors, b = [], body
+        while b > 0:
+            ancestors.append(b)
+            b = int(m.body_parentid[b])
+        offset = float(np.linalg.norm(local))
+        direction = tuple(float(x) for x in r.reshape(3, 3)[:, axis] * np.sign(local[axis]))
+        return cls(body, tuple(ancestors), offset, direction, axis, float(-m.opt.gravity[2]))
+
+    def mass_fields(self, mx: mjx.Model, added_mass: jax.Array):
+        """``body_mass, body_ipos, body_inertia, body_subtreemass`` with the sphere added."""
+        b, s = self.body, added_mass
+        m0 = mx.body_mass[b]
+        total = m0 + s
+        shift = s * self.offset / total  # the body's COM moves toward the sphere
+        # Parallel axes about the new COM: the body's COM at -shift, the sphere at offset - shift.
+        d2 = m0 * shift ** 2 + s * (self.offset - shift) ** 2
+        perpendicular = jnp.asarray(np.arange(3) != self.axis, mx.body_inertia.dtype)
+        inertia = mx.body_inertia[b] + 0.4 * s * SPHERE_RADIUS ** 2 + d2 * perpendicular
+        ipos = mx.body_ipos[b] + shift * jnp.asarray(self.direction, mx.body_ipos.dtype)
+        ancestors = np.asarray(self.ancestors)
+        return (mx.body_mass.at[b].add(s), mx.body_ipos.at[b].set(ipos), mx.body_inertia.at[b].set(inertia),
+                mx.body_subtreemass.at[ancestors].add(s))
+
+    def apply(self, mx: mjx.Model, p: Perturbation) -> mjx.Model:
+        """The model with ``p``'s gravity and load (pure; vmap it with ``in_axes(mx)``)."""
+        mass, ipos, inertia, subtree = self.mass_fields(mx, p.added_mass)
+        return mx.tree_replace({
+            "opt.gravity": gravity(p.tilt, self.g).astype(mx.opt.gravity.dtype),
+            "body_mass": mass, "body_ipos": ipos, "body_inertia": inertia, "body_subtreemass": subtree,
+        })
+
+    @staticmethod
+    def in_axes(mx: mjx.Model) -> mjx.Model:
+        """``in_axes`` of a batch of ``apply``'s outputs: 0 on the overridden fields."""
+        axes = jax.tree.map(lambda _: None, mx)
+        return axes.tree_replace({"opt.gravity": 0, "body_mass": 0, "body_ipos": 0, "body_inertia": 0,
+                                  "body_subtreemass": 0})
