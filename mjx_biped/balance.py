@@ -77,6 +77,8 @@ class Controller:
       hidden: hidden widths of each joint network (44 → hidden → 1).
       k: K, proposals per SA epoch.
       record_every: cycles between two trajectory samples.
+      robot_block: a device runs its robots in blocks of this many (MJX with
+        two host devices deadlocks at batches of 256, DESIGN.md §4).
       buffer_size: Algorithm 4 pairs kept per robot (a ring).
       height_drop: a root this far (m) below its start has fallen.
       min_support_load: share of the body weight below which the left foot has lost contact.
@@ -87,6 +89,7 @@ class Controller:
     hidden: tuple[int, ...] = (20,)
     k: int = 100
     record_every: int = 25
+    robot_block: int = 64
     buffer_size: int = 1024
     height_drop: float = 0.15
     min_support_load: float = 0.05
@@ -172,6 +175,7 @@ class Record(NamedTuple):
     output: jax.Array  # [8] accepted network outputs
     target: jax.Array  # [8] the networks' targets
     joints: jax.Array  # [16] joint positions
+    root: jax.Array  # [7] free-joint position and quaternion (with ``joints``, the whole qpos)
     command: jax.Array  # [16] set-points
     error: jax.Array
     status: jax.Array
@@ -400,12 +404,12 @@ def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
         obs = observe(mxr, robot.data)
         loads = jnp.sum(obs.sensors.reshape(2, 4), -1) / weight
         return Record(robot.cycle, obs.com, obs.cop, loads, robot.accepted, settings.motion[robot.target][net_slot],
-                      obs.joints, robot.command, robot.error, robot.status, robot.target)
+                      obs.joints, robot.data.qpos[:7], robot.command, robot.error, robot.status, robot.target)
 
     batched_step = jax.vmap(step)
     batched_record = jax.vmap(record)
 
-    def run_chunk(robots, settings, n_cycles):
+    def run_block(robots, settings, n_cycles):
         def inner(r, _):
             return batched_step(r, settings), None
 
@@ -415,11 +419,30 @@ def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
 
         return jax.lax.scan(outer, robots, None, length=n_cycles // controller.record_every)
 
-    compiled = jax.jit(run_chunk, static_argnames="n_cycles")
+    def run_local(robots, settings, n_cycles):
+        """A device's robots, in blocks of ``robot_block`` one after another."""
+        n = robots.cycle.shape[0]
+        blocks = n // controller.robot_block if n > controller.robot_block and n % controller.robot_block == 0 else 1
+        if blocks == 1:
+            return run_block(robots, settings, n_cycles)
+        split = lambda x: x.reshape(blocks, n // blocks, *x.shape[1:])
+        out, rec = jax.lax.map(lambda a: run_block(*a, n_cycles), jax.tree.map(split, (robots, settings)))
+        merge = lambda x: x.reshape(n, *x.shape[2:])
+        return jax.tree.map(merge, out), jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1).reshape(x.shape[1], n, *x.shape[3:]), rec)
+
+    @functools.cache
+    def compiled(n_cycles: int, n_devices: int):
+        mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:n_devices]), ("robots",))
+        spec = jax.sharding.PartitionSpec
+        fn = jax.jit(jax.shard_map(functools.partial(run_local, n_cycles=n_cycles), mesh=mesh,
+                                   in_specs=(spec("robots"), spec("robots")),
+                                   out_specs=(spec("robots"), spec(None, "robots")), check_vma=False))
+        return fn, jax.sharding.NamedSharding(mesh, spec("robots"))
 
     def run(robots: Robot, settings: Settings, n_cycles: int):
         if n_cycles % controller.record_every:
             raise ValueError(f"n_cycles must be a multiple of record_every={controller.record_every}")
-        return compiled(robots, settings, n_cycles=int(n_cycles))
+        fn, sharding = compiled(int(n_cycles), sa.device_count_for(robots.cycle.shape[0]))
+        return fn(jax.device_put(robots, sharding), jax.device_put(settings, sharding))
 
     return Online(init=jax.jit(jax.vmap(init)), run=run, step=step, energy=energy, outputs=outputs)

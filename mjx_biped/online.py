@@ -234,8 +234,12 @@ def _record_path(run_dir: pathlib.Path, cycle: int) -> pathlib.Path:
 
 
 def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False, overwrite: bool = False,
-        progress: bool = True) -> Result:
-    """Runs (or resumes) online training into ``run_dir``; see the module docstring for its files."""
+        progress: bool = True, params: jax.Array | None = None) -> Result:
+    """Runs (or resumes) online training into ``run_dir``; see the module docstring for its files.
+
+    ``params`` (``[P]``, fresh runs only) replaces every robot's initial networks,
+    e.g. retrained ones driven with ``max_epochs = 0``.
+    """
     from tqdm.auto import tqdm
 
     config.validate()
@@ -254,6 +258,9 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
         (run_dir / "config.json").write_text(config.to_json())
     else:
         robots, cycle = init_robots(config, online, settings), 0
+        if params is not None:
+            chain = robots.chain._replace(params=jnp.broadcast_to(params, robots.chain.params.shape))
+            robots = robots._replace(chain=chain)
         (run_dir / "config.json").write_text(config.to_json())
     start = cycle
     n_targets = int(settings.motion.shape[1])

@@ -65,7 +65,7 @@ class Overrides:
     """
 
     body: int
-    ancestors: tuple[int, ...]  # bodies whose subtree contains ``body`` (incl. it)
+    ancestors: tuple[int, ...]  # bodies whose subtree contains ``body`` (it, ..., the world)
     offset: float  # distance of the sphere's centre from the body's COM (m)
     direction: tuple[float, float, float]  # unit vector from COM to sphere, body frame
     axis: int  # the principal axis of the body's inertial frame along ``direction``
@@ -83,10 +83,10 @@ class Overrides:
         axis = int(np.argmax(np.abs(local)))
         if np.abs(np.delete(local, axis)).max() > 1e-9:
             raise ValueError(f"site {LOAD_SITE!r} must lie on a principal axis of {LOADED_BODY!r}")
-        ancestors, b = [], body
+        ancestors, b = [body], body
         while b > 0:
-            ancestors.append(b)
             b = int(m.body_parentid[b])
+            ancestors.append(b)
         offset = float(np.linalg.norm(local))
         direction = tuple(float(x) for x in r.reshape(3, 3)[:, axis] * np.sign(local[axis]))
         return cls(body, tuple(ancestors), offset, direction, axis, float(-m.opt.gravity[2]))

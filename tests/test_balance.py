@@ -1,0 +1,200 @@
+"""The online task (Algorithms 3-5) in MJX physics: ramp, target rule, ankle rule, perturbations,
+NaN isolation, resume, Algorithm 4 retraining and the CLI's bad-input rules.
+
+One small configuration (6 robots: clean, 5° tilt, added mass; 2 each) and one
+chunk length serve every test, so the loop compiles once.
+"""
+
+import dataclasses
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from mjx_biped import balance, model, motion, online, perturbation, retrain
+
+CHUNK = 50
+CONFIG = online.OnlineConfig(chains=2, tilt_deg=5.0, added_mass=perturbation.PAPER_ADDED_MASS, hidden=(8,),
+                             k=50, max_epochs=4, delta_c=0.01, delta_e=0.05, record_every=1,
+                             chunk_cycles=CHUNK, max_cycles=2 * CHUNK, checkpoint_every=CHUNK)
+pytestmark = pytest.mark.timeout(900)
+
+
+@pytest.fixture(scope="module")
+def loop():
+    on = balance.make(CONFIG.controller)
+    settings = CONFIG.settings()
+    return on, settings, online.init_robots(CONFIG, on, settings)
+
+
+def _run(on, robots, settings, chunks=2):
+    recs = []
+    for _ in range(chunks):
+        robots, rec = on.run(robots, settings, CHUNK)
+        recs.append(jax.tree.map(np.asarray, rec))
+    return robots, jax.tree.map(lambda *x: np.concatenate(x), *recs)
+
+
+@pytest.fixture(scope="module")
+def trajectory(loop):
+    on, settings, robots = loop
+    return _run(on, robots, settings)
+
+
+def test_ramp_never_moves_a_set_point_more_than_delta_c(trajectory):
+    _, rec = trajectory
+    steps = np.abs(np.diff(rec.command, axis=0))
+    assert steps.max() <= CONFIG.delta_c * (1 + 1e-5)
+    assert steps.max() > 0.5 * CONFIG.delta_c  # the robots did move
+
+
+def test_target_advances_only_once_learned(trajectory):
+    _, rec = trajectory
+    advanced = np.diff(rec.target_index, axis=0)
+    assert set(np.unique(advanced)) <= {0, 1}
+    assert advanced.sum() >= 1, f"no robot learned a target (errors {rec.error[-1]}): the test would be vacuous"
+    # The error recorded in the cycle that advanced is that of the target it left.
+    assert np.all(rec.error[1:][advanced == 1] <= CONFIG.delta_e)
+    n_targets = CONFIG.settings().motion.shape[1]
+    assert rec.target_index.max() <= n_targets - 1
+
+
+def test_ankle_rule_moves_the_com_toward_the_light_side(mj_model):
+    lean = jnp.asarray(balance.lean_directions(mj_model))
+    # Positive left ankle pitch leans the body forward (+x), positive left ankle roll to the left (+y),
+    # as the joint axes (0 -1 0) and (1 0 0) in the MJCF say.
+    np.testing.assert_array_equal(lean, [[1, 0], [0, 1]])
+    rule = lambda s: np.asarray(balance.ankle_rule(jnp.asarray(s, jnp.float32), lean, 0.01, 0.1, 10.0))
+    # s1 front-left, s2 front-right, s3 rear-right, s4 rear-left.
+    np.testing.assert_allclose(rule([100, 100, 50, 50]), [-0.01, 0.0])  # front heavy: lean back
+    np.testing.assert_allclose(rule([50, 50, 100, 100]), [0.01, 0.0])  # rear heavy: lean forward
+    np.testing.assert_allclose(rule([100, 50, 50, 100]), [0.0, -0.01])  # left heavy: lean right
+    np.testing.assert_allclose(rule([100, 100, 100, 100]), [0.0, 0.0])  # balanced
+    np.testing.assert_allclose(rule([1.05, 1, 1, 1.05]), [0.0, 0.0])  # inside the dead band
+    np.testing.assert_allclose(rule([2, 1, 1, 2]), [0.0, 0.0])  # foot in the air (< 10 N)
+
+
+def test_tilted_floor_loads_the_downhill_foot(loop):
+    on, settings, robots = loop
+    still = settings._replace(motion=jnp.zeros_like(settings.motion))  # zero targets
+    robots, _ = _run(on, robots, still)
+    loads = np.asarray(robots.data.sensordata)[:, model.index(model.load()).foot_sensor_adr].reshape(-1, 2, 4).sum(-1)
+    flat, tilted = loads[0], loads[2]  # robots 0-1 clean, 2-3 tilted by 5°
+    assert abs(flat[0] - flat[1]) < 0.05 * flat.sum()
+    assert tilted[1] > 1.2 * tilted[0]  # downhill is -y: the right foot carries more
+    # and the whole robot has moved downhill relative to the flat one
+    assert np.asarray(robots.data.qpos)[2, 1] < np.asarray(robots.data.qpos)[0, 1] - 1e-4
+
+
+def test_added_mass_is_exactly_the_sphere(mj_model):
+    mx = mjx.put_model(mj_model, impl="jax")
+    ov = perturbation.Overrides.of(mj_model)
+    loaded = ov.apply(mx, perturbation.make(0.0, perturbation.PAPER_ADDED_MASS))
+    assert perturbation.PAPER_ADDED_MASS == pytest.approx(4.18879, abs=1e-5)
+    assert float(jnp.sum(loaded.body_mass) - jnp.sum(mx.body_mass)) == pytest.approx(4.18879, abs=1e-4)
+    assert float(loaded.body_subtreemass[0] - mx.body_subtreemass[0]) == pytest.approx(4.18879, abs=1e-4)
+    # Against MuJoCo's own compiler with the sphere as a geom at the hand.
+    spec = mujoco.MjSpec.from_file(str(model.MODEL_PATH))
+    body = spec.body(perturbation.LOADED_BODY)
+    site = mj_model.site(perturbation.LOAD_SITE)
+    body.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[perturbation.SPHERE_RADIUS, 0, 0], pos=site.pos,
+                  mass=perturbation.PAPER_ADDED_MASS, contype=0, conaffinity=0)
+    ref = spec.compile()
+    b = ov.body
+    np.testing.assert_allclose(loaded.body_mass[b], ref.body_mass[b], rtol=1e-6)
+    np.testing.assert_allclose(loaded.body_ipos[b], ref.body_ipos[b], atol=1e-6)
+    np.testing.assert_allclose(np.sort(loaded.body_inertia[b]), np.sort(ref.body_inertia[b]), rtol=1e-5)
+    # The tilt only rotates gravity.
+    tilted = ov.apply(mx, perturbation.make(1.0, 0.0))
+    np.testing.assert_allclose(tilted.opt.gravity, 9.81 * np.array([0, -np.sin(np.pi / 180), -np.cos(np.pi / 180)]),
+                               rtol=1e-6)
+    np.testing.assert_array_equal(tilted.body_mass, mx.body_mass)
+
+
+def test_nan_in_one_robot_leaves_the_others_bit_identical(loop, trajectory):
+    on, settings, robots = loop
+    clean, clean_rec = trajectory
+    data = robots.data
+    poisoned = robots._replace(data=data.replace(qvel=data.qvel.at[1].set(jnp.nan)))
+    out, rec = _run(on, poisoned, settings)
+    assert int(out.status[1]) == balance.DIVERGED
+    others = np.arange(len(out.status)) != 1
+    for a, b in zip(jax.tree.leaves(rec), jax.tree.leaves(clean_rec)):
+        np.testing.assert_array_equal(a[:, others], b[:, others])
+    for a, b in zip(jax.tree.leaves(out._replace(chain=out.chain._replace(key=None))),
+                    jax.tree.leaves(clean._replace(chain=clean.chain._replace(key=None)))):
+        np.testing.assert_array_equal(np.asarray(a)[others], np.asarray(b)[others])
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory, loop):
+    path = tmp_path_factory.mktemp("online") / "full"
+    return online.run(CONFIG, path, progress=False)
+
+
+def test_resume_is_bit_exact(tmp_path, full_run):
+    half = dataclasses.replace(CONFIG, max_cycles=CHUNK)
+    online.run(half, tmp_path / "r", progress=False)
+    resumed = online.run(CONFIG, tmp_path / "r", resume=True, progress=False)
+    key_free = lambda r: jax.tree.leaves(r._replace(chain=r.chain._replace(key=None)))
+    for a, b in zip(key_free(resumed.robots), key_free(full_run.robots)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(jax.random.key_data(resumed.robots.chain.key),
+                                  jax.random.key_data(full_run.robots.chain.key))
+    for name in ("trajectory.npz", "buffer.npz"):
+        a, b = np.load(tmp_path / "r" / name), np.load(full_run.run_dir / name)
+        for k in a.files:
+            np.testing.assert_array_equal(a[k], b[k])
+    assert (tmp_path / "r" / "summary.csv").read_text() == (full_run.run_dir / "summary.csv").read_text()
+
+
+def test_run_directory_has_the_figures_and_table(full_run):
+    for name in ("config.json", "summary.csv", "groups.csv", "trajectory.npz", "buffer.npz", "com.png",
+                 "staircase.png", "ramp.png"):
+        assert (full_run.run_dir / name).is_file(), name
+    assert [t["group"] for t in full_run.table] == ["clean", "tilt 5 deg", "mass 4.18879 kg"]
+    assert all(t["robots"] == 2 for t in full_run.table)
+
+
+def test_retrained_networks_fit_the_pairs_and_drive(full_run):
+    x, y = retrain.load_pairs(full_run.run_dir)
+    assert x.shape[1] == balance.N_INPUTS and y.shape[1] == len(balance.NET_JOINTS) and len(x) > 0
+    params, fit = retrain.fit(CONFIG.controller, x, y, jax.random.key(0), steps=300, batch=64, learning_rate=1e-2)
+    assert fit.mse < 0.5 * fit.mse_start
+    driven = retrain.drive(full_run.run_dir, params, progress=False)
+    assert (driven.run_dir / "groups.csv").is_file()
+    assert int(np.asarray(driven.robots.chain.epoch).max()) == 0  # no annealing at all
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--chains", "0"], "--chains"),
+    (["--motion", "moonwalk"], "--motion"),
+    (["--chunk-cycles", "30"], "--chunk-cycles"),
+    (["--limits-v=0.1,-0.1"], "--limits-v"),
+    (["--resume"], "--resume needs --run-dir"),
+])
+def test_cli_rejects_bad_input_in_one_line(argv, message, tmp_path, capsys):
+    assert online.main([*argv, "--run-dir", str(tmp_path / "x")] if "--resume" not in argv else argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err
+    assert not (tmp_path / "x").exists()
+
+
+def test_cli_refuses_to_change_a_run_on_resume(full_run, capsys):
+    before = sorted(p.name for p in full_run.run_dir.iterdir())
+    assert online.main(["--run-dir", str(full_run.run_dir), "--resume", "--delta-c", "0.001"]) == 2
+    assert "--delta-c" in capsys.readouterr().err
+    assert online.main(["--run-dir", str(full_run.run_dir)]) == 2  # not empty, no --overwrite
+    assert sorted(p.name for p in full_run.run_dir.iterdir()) == before
+
+
+def test_motions_are_data():
+    frontal, sagittal = motion.load("frontal"), motion.load("sagittal")
+    assert frontal.shape == sagittal.shape == (motion.N_POSITIONS + 1, len(model.DOF_NAMES))
+    np.testing.assert_allclose(frontal[-1, model.DOF_NAMES.index("right_hip_roll")], np.pi / 2, rtol=1e-6)
+    np.testing.assert_allclose(sagittal[-1, model.DOF_NAMES.index("right_hip_pitch")], np.pi / 2, rtol=1e-6)
+    np.testing.assert_array_equal(frontal[0], motion.first_stable_position())
