@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run test bench viewer clean
+.PHONY: run online test bench viewer clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,6 +15,10 @@ $(STAMP): pyproject.toml
 ## run: offline SA training, 64 chains, paper settings (about 30 s on 2 cores)
 run: $(STAMP)
 	$(PY) -m mjx_biped.anneal --chains 64
+
+## online: online training in MJX physics, frontal leg raise, clean / 1 deg tilt / +4.189 kg
+online: $(STAMP)
+	$(PY) -m mjx_biped.online --motion frontal
 
 ## test: the test suite
 test: $(STAMP)
