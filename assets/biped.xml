@@ -28,7 +28,10 @@
   <default>
     <geom contype="0" conaffinity="0" density="1000" rgba="0.75 0.72 0.68 1"/>
     <joint type="hinge" damping="10" armature="0.05" limited="false"/>
-    <position kp="1000" ctrllimited="false"/>
+    <!-- kp 3000: at 1000 the body's side-to-side stiffness on one ankle (kp - m g h ~ 240 Nm/rad)
+         lets an opening hip roll tilt the body and roll the loaded foot instead of lifting it, and
+         no leg raise completes; 3000 keeps explicit Euler at 4 ms stable (8000 diverges). -->
+    <position kp="3000" ctrllimited="false"/>
     <site group="3" rgba="1 0.3 0.3 0.4"/>
     <default class="pad">
       <geom type="sphere" size="0.005" density="0" contype="0" conaffinity="1"

@@ -114,6 +114,7 @@ class Settings(NamedTuple):
       max_epochs: cap on SA epochs (the paper's "epochs") per control cycle;
         0 drives the motion with fixed networks: their outputs are always
         accepted, learned or not.
+      ankle_gain: Algorithm 5's nudge per cycle, as a share of Δc.
       ankle_deadband: Algorithm 5 leaves an ankle alone while the foot's centre
         of pressure is within this share of the half-foot from its centre.
       perturbation: floor tilt and added mass.
@@ -123,6 +124,7 @@ class Settings(NamedTuple):
     sa: sa.Settings
     delta_c: jax.Array
     max_epochs: jax.Array
+    ankle_gain: jax.Array
     ankle_deadband: jax.Array
     perturbation: Perturbation
     motion: jax.Array
@@ -379,7 +381,8 @@ def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
                      buf.y.at[slot].set(jnp.where(push, out, buf.y[slot])), buf.count + push)
         # Algorithm 5 moves the support ankles' offsets; every set-point ramps by at most Δc.
         balance = robot.balance + jnp.where(right_loaded, 0.0, ankle_rule(
-            obs.sensors[:4], lean, dc, settings.ankle_deadband, controller.min_support_load * weight))
+            obs.sensors[:4], lean, settings.ankle_gain * dc, settings.ankle_deadband,
+            controller.min_support_load * weight))
         goal = settings.motion[robot.target][moving].at[net_joint].set(accepted).at[ankle_joint].add(balance)
         command = robot.command + jnp.clip(goal - robot.command, -dc, dc)
         # Physics.

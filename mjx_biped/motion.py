@@ -8,9 +8,10 @@ the right leg to 90°: in the frontal plane (hip roll) or in the sagittal plane
 (hip pitch).  A user's own motion is an ``.npy`` file of shape ``[N, 20]``.
 
 The first stable position is found, as the paper does, by small joint moves,
-in physics (native MuJoCo) rather than by the annealer: both legs lean left in
-parallel (ankle rolls and hip rolls by ±φ, feet and pelvis level) and φ grows
-until the COM is over the left sole's centre.
+in physics (native MuJoCo, with the robot's own perturbation) rather than by
+the annealer: both legs lean left in parallel (ankle rolls and hip rolls by ±φ,
+feet and pelvis level) and φ grows until the COM is over the left sole's
+centre.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import pathlib
 import mujoco
 import numpy as np
 
-from mjx_biped import model
+from mjx_biped import model, perturbation
 
 N_POSITIONS = 50
 FINAL_ANGLE = float(np.pi / 2)
@@ -40,45 +41,50 @@ def lean(phi: float) -> np.ndarray:
 
 
 @functools.cache
-def first_stable_position(m: mujoco.MjModel | None = None, step: float = 7e-5, max_lean: float = 0.5) -> np.ndarray:
+def first_stable_position(tilt_deg: float = 0.0, added_mass: float = 0.0, step: float = 7e-5,
+                          max_lean: float = 0.5) -> np.ndarray:
     """The lean that brings the COM over the left sole's centre, found by small joint moves in physics.
 
-    Native MuJoCo steps the robot from position 0 while the lean φ grows by
-    ``step`` rad per 4 ms step (the paper's Δc), and stops once the COM's
-    ground projection reaches the left sole's centre line (y = 0 there).  In
-    physics this takes less lean than the kinematics predicts (φ ≈ 0.11 against
-    0.135 rad), because the servos sag under the load the stance puts on them.
+    Native MuJoCo steps the robot (with the given perturbation) from position 0
+    while the lean φ grows by ``step`` rad per 4 ms step (the paper's Δc), and
+    stops once the COM's ground projection along gravity reaches the left
+    sole's centre line (y = 0 there): φ ≈ 0.125 rad on flat ground, more on a
+    floor tilted downhill to the right or with the load on the right hand.
     """
-    m = model.load() if m is None else m
+    base = model.load()
+    m = perturbation.native(base, tilt_deg, added_mass) if tilt_deg or added_mass else base
     b = model.index(m)
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
     left_sole = int(b.sole_site[0])
+    down = m.opt.gravity / np.linalg.norm(m.opt.gravity)
     phi = 0.0
     while phi < max_lean:
         phi += step
         d.ctrl[b.actuator_ids] = lean(phi)[b.moving_dof]
         mujoco.mj_step(m, d)
-        offset = d.site_xmat[left_sole].reshape(3, 3).T @ (d.subtree_com[b.root_body] - d.site_xpos[left_sole])
-        if offset[1] >= 0.0:
+        rot = d.site_xmat[left_sole].reshape(3, 3)
+        v = d.subtree_com[b.root_body] - d.site_xpos[left_sole]
+        ground = v - down * np.dot(v, rot[:, 2]) / np.dot(down, rot[:, 2])
+        if (rot.T @ ground)[1] >= 0.0:
             return lean(phi)
     raise ValueError(f"no lean up to {max_lean} rad brings the COM over the left foot")
 
 
-def leg_raise(joint: str, n: int = N_POSITIONS, final: float = FINAL_ANGLE,
-              m: mujoco.MjModel | None = None) -> np.ndarray:
+def leg_raise(joint: str, n: int = N_POSITIONS, final: float = FINAL_ANGLE, tilt_deg: float = 0.0,
+              added_mass: float = 0.0) -> np.ndarray:
     """The first stable position, then ``n`` postures with ``joint`` going linearly to ``final``."""
-    start = first_stable_position(m)
+    start = first_stable_position(tilt_deg, added_mass)
     slot = model.DOF_NAMES.index(joint)
     out = np.repeat(start[None], n + 1, axis=0)
     out[1:, slot] = np.linspace(start[slot], final, n + 1)[1:]
     return out
 
 
-def load(name_or_path: str) -> np.ndarray:
-    """A motion by name (``frontal``, ``sagittal``) or from an ``.npy`` file of shape ``[N, 20]``."""
+def load(name_or_path: str, tilt_deg: float = 0.0, added_mass: float = 0.0) -> np.ndarray:
+    """A motion by name (``frontal``, ``sagittal``), for the robot's perturbation, or an ``.npy`` file ``[N, 20]``."""
     if name_or_path in MOTIONS:
-        return leg_raise(MOTIONS[name_or_path])
+        return leg_raise(MOTIONS[name_or_path], tilt_deg=tilt_deg, added_mass=added_mass)
     path = pathlib.Path(name_or_path)
     if path.suffix != ".npy" or not path.is_file():
         raise ValueError(f"--motion must be one of {sorted(MOTIONS)} or an existing .npy file, got {name_or_path!r}")

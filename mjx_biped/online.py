@@ -53,6 +53,7 @@ class OnlineConfig:
       seed: root PRNG seed.
       delta_c: Δc, the most a set-point moves per cycle (rad; paper: 0.00007).
       delta_e: Δe, the error under which a target is learned.
+      ankle_gain: Algorithm 5's nudge per cycle, as a share of Δc.
       ankle_deadband: Algorithm 5 acts on imbalances above this share of the foot's load.
       t0, delta_t, temp_var, delta_epoch: the SA schedule (T, DeltaT, TempVar, DeltaEpoch).
       limits_w, limits_v: LimitsW (initial weights), LimitsV (proposal step).
@@ -73,6 +74,7 @@ class OnlineConfig:
     seed: int = 0
     delta_c: float = 7e-5
     delta_e: float = 0.03
+    ankle_gain: float = 0.1
     ankle_deadband: float = 0.1
     t0: float = 1e-3
     delta_t: float = 0.85
@@ -101,7 +103,7 @@ class OnlineConfig:
             raise ConfigError(f"--delta-epoch must be >= 0 (0 = never reheat), got {self.delta_epoch}")
         if not 0 <= self.seed < 2 ** 32:
             raise ConfigError(f"--seed must be in [0, 2**32), got {self.seed}")
-        for name in ("tilt_deg", "added_mass", "delta_c", "delta_e", "ankle_deadband", "t0", "delta_t",
+        for name in ("tilt_deg", "added_mass", "delta_c", "delta_e", "ankle_gain", "ankle_deadband", "t0", "delta_t",
                      "alpha", "beta", "limits_w", "limits_v"):
             if not all(math.isfinite(v) for v in np.atleast_1d(getattr(self, name))):
                 raise ConfigError(f"{flag(name)} must be finite, got {getattr(self, name)}")
@@ -110,8 +112,10 @@ class OnlineConfig:
                               f"got {self.chunk_cycles}")
         if not -45 <= self.tilt_deg <= 45:
             raise ConfigError(f"--tilt-deg must be in [-45, 45], got {self.tilt_deg}")
-        if self.added_mass < 0 or self.delta_c <= 0 or self.delta_e <= 0 or self.t0 < 0:
-            raise ConfigError("--added-mass and --T0 must be >= 0, --delta-c and --delta-e > 0")
+        if min(self.added_mass, self.t0, self.ankle_gain, self.ankle_deadband) < 0 or self.delta_c <= 0 \
+                or self.delta_e <= 0:
+            raise ConfigError("--added-mass, --T0, --ankle-gain and --ankle-deadband must be >= 0, "
+                              "--delta-c and --delta-e > 0")
         if not 0.0 < self.delta_t <= 1.0:
             raise ConfigError(f"--delta-t must be in (0, 1], got {self.delta_t}")
         for name in ("limits_w", "limits_v"):
@@ -148,10 +152,12 @@ class OnlineConfig:
             sa=sa.Settings(schedule=make_schedule(self.t0, self.delta_t, self.temp_var, self.delta_epoch, None),
                            limits_v=jnp.asarray(self.limits_v, jnp.float32), target_energy=jnp.float32(self.delta_e),
                            task=offline.make_weights(self.alpha, self.beta, self.limits_w)),
-            delta_c=jnp.float32(self.delta_c), max_epochs=jnp.int32(self.max_epochs), ankle_deadband=jnp.float32(self.ankle_deadband),
-            perturbation=perturbation.make(0.0, 0.0), motion=jnp.asarray(motion.load(self.motion)))
+            delta_c=jnp.float32(self.delta_c), max_epochs=jnp.int32(self.max_epochs),
+            ankle_gain=jnp.float32(self.ankle_gain), ankle_deadband=jnp.float32(self.ankle_deadband),
+            perturbation=perturbation.make(0.0, 0.0), motion=jnp.zeros(()))
         batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), one)
-        return batched._replace(perturbation=perturbation.make(tilt, mass))
+        motions = np.repeat([motion.load(self.motion, g[1], g[2]) for g in groups], self.chains, axis=0)
+        return batched._replace(perturbation=perturbation.make(tilt, mass), motion=jnp.asarray(motions))
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2)
@@ -405,6 +411,8 @@ def parser() -> argparse.ArgumentParser:
     c.add_argument("--delta-c", type=float, default=None,
                    help=f"Δc, most a set-point moves per cycle in rad (default {d.delta_c:g} = {d.delta_c / DT:g} rad/s)")
     c.add_argument("--delta-e", type=float, default=None, help=f"Δe, error under which a target is learned (default {d.delta_e:g})")
+    c.add_argument("--ankle-gain", type=float, default=None,
+                   help=f"Algorithm 5's nudge per cycle as a share of Δc (default {d.ankle_gain:g})")
     c.add_argument("--ankle-deadband", type=float, default=None,
                    help=f"Algorithm 5 acts on sensor imbalances above this share of the foot's load (default {d.ankle_deadband:g})")
     c.add_argument("--max-epochs", type=int, default=None, help=f"SA epochs allowed per control cycle (default {d.max_epochs})")

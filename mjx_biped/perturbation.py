@@ -27,6 +27,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from mjx_biped.model import MODEL_PATH
+
 LOADED_BODY = "right_radius"
 LOAD_SITE = "right_hand"
 SPHERE_RADIUS = 0.1
@@ -49,6 +51,20 @@ class Perturbation(NamedTuple):
 
 def make(tilt_deg=0.0, added_mass=0.0) -> Perturbation:
     return Perturbation(jnp.deg2rad(jnp.asarray(tilt_deg, jnp.float32)), jnp.asarray(added_mass, jnp.float32))
+
+
+def native(m: mujoco.MjModel, tilt_deg: float = 0.0, added_mass: float = 0.0) -> mujoco.MjModel:
+    """The same perturbation for native MuJoCo: a copy of ``m`` with rotated gravity and the sphere as a geom."""
+    spec = mujoco.MjSpec.from_file(str(MODEL_PATH))
+    if added_mass:
+        site = m.site(LOAD_SITE)
+        spec.body(LOADED_BODY).add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[SPHERE_RADIUS, 0, 0],
+                                        pos=site.pos, mass=added_mass, contype=0, conaffinity=0,
+                                        rgba=[0.8, 0.3, 0.2, 1])
+    out = spec.compile()
+    tilt, g = np.deg2rad(tilt_deg), float(-m.opt.gravity[2])
+    out.opt.gravity[:] = g * np.array([0.0, -np.sin(tilt), -np.cos(tilt)])
+    return out
 
 
 def gravity(tilt: jax.Array, g: float = 9.81) -> jax.Array:
