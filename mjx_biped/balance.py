@@ -11,27 +11,29 @@ One control cycle of one robot (``step``; the whole batch is ``vmap``-ped):
    distance of the COM of the *commanded* posture — the target with the
    network joints replaced by their outputs — from the left sole's centre, by
    ``kinematics`` for the nominal robot with the support foot flat).  The
-   energy annealed is the largest of the eight errors is compared with Δe; while it is above
-   Δe and fewer than ``max_epochs`` SA epochs ran this cycle, the networks are
-   annealed by ``sa.make_kernel``'s step (all eight networks are one parameter
-   vector; a proposal changes one weight).  Once the error is ≤ Δe the outputs
-   are *accepted*; otherwise the previous accepted outputs stand and the
-   physics waits.  The target advances to the next posture (never past the
-   last) once it is learned and the set-points have reached the accepted
-   outputs: the paper's staircase, each step ramped;
+   energy annealed is the largest of the eight errors.  A target is learned
+   once, when it becomes current: while the error is above Δe, the networks
+   are annealed by ``sa.make_kernel``'s step (all eight networks are one
+   parameter vector; a proposal changes one weight), at most ``max_epochs``
+   SA epochs per cycle, and the physics waits (the set-points hold).  Once the
+   error is ≤ Δe the outputs are *accepted*; the target advances to the next
+   posture (never past the last) once the set-points have reached them: the
+   paper's staircase, each step ramped;
 3. every joint moves toward its set-point by at most Δc per cycle: the eight
    network joints toward the accepted outputs, the others toward the target;
 4. Algorithm 5: in single support, the ankle joints of the support (left)
-   foot are nudged by Δc so as to move the foot's centre of pressure toward
-   its centre (the four sensors equal): an offset added to their reference,
-   reached by the same Δc ramp.  In double support every ankle follows the
-   reference: there the rule feeds back positively (an ankle torque tilts its
-   own foot, which shifts the load further the same way) and the two feet
-   fight; robots fell within 250 cycles with the ankles driven to 0.2–0.5 rad;
+   foot are nudged by ``ankle_gain``·Δc so as to move the foot's centre of
+   pressure toward its centre (the four sensors equal): an offset added to
+   their reference, reached by the same Δc ramp.  In double support every
+   ankle follows the reference: there the rule feeds back positively (an ankle
+   torque tilts its own foot, which shifts the load further the same way) and
+   the two feet fight; robots fell within 250 cycles with the ankles driven to
+   0.2–0.5 rad.  A full-Δc nudge pumps the lightly damped sway of the body on
+   its ankle (period ≈ 0.9 s) until it tips; 0.1·Δc does not;
 5. one physics step (``mjx.step``, position actuators at the set-points).
 
-Algorithm 4: pairs (input, accepted output) whose error is ≤ Δe are kept in a
-ring buffer of fixed size per robot (``Buffer``).
+Algorithm 4: the pair (input, accepted output) of every learned target, whose
+error is ≤ Δe, is kept in a ring buffer of fixed size per robot (``Buffer``).
 
 Verdicts: a robot *falls* if its root drops more than ``height_drop`` below the
 start, or for more than ``grace`` consecutive cycles the left foot carries less
@@ -155,8 +157,8 @@ class Robot(NamedTuple):
     balance: jax.Array  # [2] Algorithm 5 offsets of the support foot's ankles (pitch, roll)
     accepted: jax.Array  # [8] last accepted network outputs
     target: jax.Array  # index of the current target posture
-    learned: jax.Array  # the current target has been learned
-    error: jax.Array  # last error (Algorithm 3)
+    learned: jax.Array  # the current target has been learned (its outputs accepted)
+    error: jax.Array  # error of the accepted outputs when they were learned (Algorithm 3)
     cycle: jax.Array  # control cycles run
     status: jax.Array  # RUNNING, COMPLETED, FELL or DIVERGED
     finished: jax.Array  # cycle at which it stopped running (-1 while running)
@@ -327,22 +329,24 @@ def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
         return jax.vmap(lambda k: mlp.init(k, limits_w))(keys).reshape(-1)
 
     def learn(robot: Robot, task: Task, settings: Settings):
-        """Algorithm 3's inner loop: anneal until the error is ≤ Δe or the cap is reached."""
+        """Algorithm 3's inner loop for a target not yet learned: anneal until the error is ≤ Δe or the cap."""
         delta_e = settings.sa.target_energy
+        pending = ~robot.learned
         s_cycle = settings.sa._replace(task=task)
         e = energy(robot.chain.params, task)
         chain = robot.chain._replace(energy=e, best_params=robot.chain.params, best_energy=e)
 
         def cond(c):
             chain, n = c
-            return (chain.best_energy > delta_e) & (n < settings.max_epochs)
+            return pending & (chain.best_energy > delta_e) & (n < settings.max_epochs)
 
         chain, _ = jax.lax.while_loop(cond, lambda c: (kernel.step(c[0], s_cycle)[0], c[1] + 1),
                                       (chain, jnp.int32(0)))
-        learned = chain.best_energy <= delta_e
+        # With max_epochs = 0 (driving fixed networks) the outputs are taken as they are.
+        learned = pending & ((chain.best_energy <= delta_e) | (settings.max_epochs == 0))
         chain = chain._replace(params=jnp.where(learned, chain.best_params, chain.params),
                                energy=jnp.where(learned, chain.best_energy, chain.energy))
-        return chain, learned
+        return jax.tree.map(lambda new, old: jnp.where(pending, new, old), chain, robot.chain), learned
 
     def step(robot: Robot, settings: Settings) -> Robot:
         mxr = overrides.apply(mx, settings.perturbation)
@@ -360,43 +364,39 @@ def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
         worst = jnp.where(right_loaded, robot.worst_excursion,
                           jnp.maximum(robot.worst_excursion, kinematics.excursion(obs.com)))
 
-        # Algorithm 3.
+        # Algorithm 3: learn the current target once; then the physics moves to it.
         task = task_of(robot, obs, settings)
-        chain, learned = learn(robot, task, settings)
+        chain, learned_now = learn(robot, task, settings)
         out = outputs(chain.params, task.x)
-        drive = settings.max_epochs == 0
-        accepted = jnp.where(learned | drive, out, robot.accepted)
+        accepted = jnp.where(learned_now, out, robot.accepted)
+        learned = robot.learned | learned_now
         dc = settings.delta_c
-        caught_up = jnp.max(jnp.abs(accepted - robot.command[net_joint])) <= dc
-        advance = (learned | drive) & caught_up
-        n_targets = settings.motion.shape[0]
-        target = jnp.where(advance, jnp.minimum(robot.target + 1, n_targets - 1), robot.target)
-        last_learned = (robot.target == n_targets - 1) & advance
-        learned_final = robot.learned | last_learned
-        # Algorithm 4.
+        # Algorithm 4: the pair of every target learned.
         buf = robot.buffer
-        push = learned & ((target != robot.target) | (robot.cycle % controller.record_every == 0))
         slot = buf.count % controller.buffer_size
-        buf = Buffer(buf.x.at[slot].set(jnp.where(push, task.x, buf.x[slot])),
-                     buf.y.at[slot].set(jnp.where(push, out, buf.y[slot])), buf.count + push)
+        buf = Buffer(buf.x.at[slot].set(jnp.where(learned_now, task.x, buf.x[slot])),
+                     buf.y.at[slot].set(jnp.where(learned_now, out, buf.y[slot])), buf.count + learned_now)
         # Algorithm 5 moves the support ankles' offsets; every set-point ramps by at most Δc.
         balance = robot.balance + jnp.where(right_loaded, 0.0, ankle_rule(
             obs.sensors[:4], lean, settings.ankle_gain * dc, settings.ankle_deadband,
             controller.min_support_load * weight))
         goal = settings.motion[robot.target][moving].at[net_joint].set(accepted).at[ankle_joint].add(balance)
         command = robot.command + jnp.clip(goal - robot.command, -dc, dc)
+        # The target advances once learned and reached (the support ankles keep balancing).
+        reached = learned & (jnp.max(jnp.abs(goal - command).at[ankle_joint].set(0.0)) <= 1e-6)
+        advance = reached & (robot.target < settings.motion.shape[0] - 1)
+        target = robot.target + advance.astype(jnp.int32)
         # Physics.
         d = mjx.step(mxr, robot.data.replace(ctrl=robot.data.ctrl.at[b.actuator_ids].set(command)))
         finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
-        at_goal = learned_final & (jnp.max(jnp.abs(command[net_joint] - accepted)) == 0.0)
-        settled = jnp.where(at_goal, robot.settled + 1, 0)
+        settled = jnp.where(reached & ~advance, robot.settled + 1, 0)  # at the last target
         status = jnp.select([~finite, fell, settled >= controller.settle],
                             [DIVERGED, FELL, COMPLETED], RUNNING).astype(jnp.int32)
         cycle = robot.cycle + 1
         new = Robot(
             data=jax.tree.map(lambda a, b_: jnp.where(finite, a, b_), d, robot.data),
             chain=chain, command=command, balance=balance, accepted=accepted, target=target,
-            learned=jnp.where(target != robot.target, False, learned_final), error=chain.energy, cycle=cycle,
+            learned=learned & ~advance, error=jnp.where(learned_now, chain.energy, robot.error), cycle=cycle,
             status=status, finished=jnp.where(status != RUNNING, cycle, -1), outside=n_outside,
             unsupported=n_unsupported, settled=settled, worst_excursion=worst, buffer=buf)
         running = robot.status == RUNNING

@@ -73,7 +73,7 @@ class OnlineConfig:
     added_mass: float = round(perturbation.PAPER_ADDED_MASS, 3)
     seed: int = 0
     delta_c: float = 7e-5
-    delta_e: float = 0.03
+    delta_e: float = 0.01
     ankle_gain: float = 0.1
     ankle_deadband: float = 0.1
     t0: float = 1e-3
