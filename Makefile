@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run online test bench viewer clean
+.PHONY: run online test bench viewer video clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -31,6 +31,26 @@ bench: $(STAMP)
 ## viewer: open the model in MuJoCo's viewer (needs a display)
 viewer: $(STAMP)
 	$(PY) -m mujoco.viewer --mjcf assets/biped.xml
+
+## video: render robot ROBOT (default 0) of run RUN (default: the newest runs/online-*) to RUN/robotROBOT.mp4,
+## headless with OSMesa; installs Debian's libosmesa6 (if missing) and the [video] extra, for this target only
+RUN ?= $(lastword $(sort $(wildcard runs/online-*)))
+ROBOT ?= 0
+VIDEO_STAMP := $(VENV)/.installed-video
+SUDO := $(if $(filter 0,$(shell id -u)),,sudo)
+
+$(VIDEO_STAMP): $(STAMP)
+	$(PY) -m pip install --quiet -e '.[dev,video]'
+	touch $(VIDEO_STAMP)
+
+video: $(VIDEO_STAMP)
+	@test -n "$(RUN)" || { echo "make video: no runs/online-* directory; make one with python -m mjx_biped.online, or pass RUN=DIR" >&2; exit 2; }
+	@if $(PY) -c "import ctypes.util, sys; sys.exit(ctypes.util.find_library('OSMesa') is None)"; then :; \
+	elif command -v apt-get >/dev/null; then \
+		echo "make video: installing libosmesa6 (headless OpenGL)"; \
+		$(SUDO) apt-get update -qq && $(SUDO) DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libosmesa6 >/dev/null; \
+	else echo "make video: OSMesa (libOSMesa.so) is missing and there is no apt-get; install it by hand" >&2; exit 1; fi
+	MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa $(PY) -m mjx_biped.video $(RUN) --robot $(ROBOT) --out $(RUN)/robot$(ROBOT).mp4
 
 clean:
 	rm -rf $(VENV) .pytest_cache build *.egg-info
