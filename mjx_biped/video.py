@@ -56,7 +56,7 @@ from mjx_biped import model  # noqa: E402
 # Status codes of ``balance.STATUS_NAMES`` (not imported: balance pulls in JAX).
 STATUS_NAMES = ("running", "completed", "fell", "diverged")
 MAX_SECONDS = 20.0  # default cap on the video's length when ``every`` is not given
-HOLD_SECONDS = 1.0  # simulated time shown after the robot's verdict
+HOLD_SECONDS = 1.0  # the last frame (the verdict) is held this long
 LOAD_SITE = "right_hand"  # perturbation.LOAD_SITE
 LOAD_RADIUS = 0.1  # perturbation.SPHERE_RADIUS
 KEYS = ("cycle", "root", "joints", "status", "group", "dt")
@@ -69,12 +69,13 @@ class VideoError(ValueError):
 
 class Video(NamedTuple):
     path: pathlib.Path
-    frames: int
+    rendered: int  # frames drawn, one per drawn sample
+    frames: int  # frames written: the rendered ones, then a verdict's frame held HOLD_SECONDS
     fps: int
     width: int
     height: int
     every: int  # trajectory samples per frame
-    sim_seconds: float  # simulated time covered
+    sim_seconds: float  # simulated time at the last frame
     render_seconds: float  # wall time spent in mj_forward + rendering (not encoding)
 
 
@@ -104,20 +105,18 @@ def load_trajectory(run_dir: str | pathlib.Path) -> dict[str, np.ndarray]:
     return t
 
 
-def frame_samples(cycle: np.ndarray, status: np.ndarray, dt: float, fps: int, every: int | None) -> np.ndarray:
-    """Indices of the samples to draw for one robot.
+def frame_samples(status: np.ndarray, fps: int, every: int | None) -> np.ndarray:
+    """Indices of the samples of one robot to draw.
 
-    Samples run to the robot's verdict (first non-running status) plus
-    ``HOLD_SECONDS``; ``every`` (default: the smallest stride that keeps the
-    video within ``MAX_SECONDS`` at ``fps``) thins them, and the last one kept
-    is always drawn.
+    Samples run to the robot's verdict (its first non-running status: after
+    it the robot is frozen and its ``cycle`` stops); ``every`` (default: the
+    smallest stride that keeps the video, with the held last frame, within
+    ``MAX_SECONDS`` at ``fps``) thins them, and the last one is always drawn.
     """
     done = np.flatnonzero(status != 0)
-    end = len(cycle)
-    if done.size:
-        end = int(np.searchsorted(cycle, cycle[done[0]] + HOLD_SECONDS / dt, side="right"))
+    end = int(done[0]) + 1 if done.size else len(status)
     if every is None:
-        every = max(1, math.ceil(end / (fps * MAX_SECONDS)))
+        every = max(1, math.ceil(end / max(1.0, fps * (MAX_SECONDS - HOLD_SECONDS))))
     idx = np.arange(0, end, every)
     if idx[-1] != end - 1:
         idx = np.append(idx, end - 1)
@@ -232,7 +231,8 @@ def render(run_dir: str | pathlib.Path, robot: int = 0, out: str | pathlib.Path 
     cycle, status = t["cycle"][:, robot], t["status"][:, robot]
     root, joints = t["root"][:, robot], t["joints"][:, robot]
     group = str(t["group"][robot])
-    idx = frame_samples(cycle, status, dt, fps, every)
+    idx = frame_samples(status, fps, every)
+    hold = round(HOLD_SECONDS * fps) if status[idx[-1]] != 0 else 0  # a verdict's frame is held
     every = int(idx[1] - idx[0]) if len(idx) > 1 else 1
 
     m = mujoco.MjModel.from_xml_path(str(model.MODEL_PATH))  # a private copy: its buffer size changes
@@ -270,6 +270,8 @@ def render(run_dir: str | pathlib.Path, robot: int = 0, out: str | pathlib.Path 
                 target = f"  target {int(t['target_index'][i, robot])}" if "target_index" in t else ""
                 frame = draw_caption(frame, f"robot {robot} ({group})  t = {cycle[i] * dt:6.2f} s  {st}{target}")
             writer.append(frame)
+        for _ in range(hold):
+            writer.append(frame)
     except BaseException:
         if writer is not None and writer.mp4:
             writer.writer.close()
@@ -278,7 +280,8 @@ def render(run_dir: str | pathlib.Path, robot: int = 0, out: str | pathlib.Path 
     finally:
         renderer.close()
     writer.close()
-    return Video(out, len(idx), fps, width, height, every, float((cycle[idx[-1]] - cycle[idx[0]]) * dt), spent)
+    return Video(out, len(idx), len(idx) + hold, fps, width, height, every,
+                 float(cycle[idx[-1]] * dt), spent)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -317,9 +320,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{prog}: error: cannot render with MUJOCO_GL={gl!r}: {str(err).splitlines()[0]} "
               f"(for osmesa: apt-get install libosmesa6, or run 'make video')", file=sys.stderr)
         return 1
-    ms = 1000 * v.render_seconds / max(v.frames, 1)
-    print(f"{v.path}: {v.frames} frames, {v.width}x{v.height} at {v.fps} fps ({v.frames / v.fps:.1f} s of video "
-          f"for {v.sim_seconds:.1f} s simulated, every {v.every} samples); {ms:.0f} ms per frame to render")
+    ms = 1000 * v.render_seconds / max(v.rendered, 1)
+    held = f"; the verdict held {HOLD_SECONDS:g} s" if v.frames > v.rendered else ""
+    print(f"{v.path}: {v.frames} frames ({v.rendered} rendered, every {v.every} samples{held}), {v.width}x{v.height} at {v.fps} fps: {v.frames / v.fps:.1f} s of video for "
+          f"{v.sim_seconds:.2f} s simulated; {ms:.0f} ms per rendered frame")
     return 0
 
 

@@ -82,15 +82,14 @@ def test_gif_needs_only_pillow(tmp_path):
         assert img.size == (W, H)
 
 
-def test_frame_samples_cap_the_length_and_stop_after_the_verdict():
-    cycle = np.arange(2000) * 25
+def test_frame_samples_cap_the_length_and_stop_at_the_verdict():
     running = np.zeros(2000, np.int32)
-    idx = video.frame_samples(cycle, running, dt=0.004, fps=25, every=None)
-    assert len(idx) <= 25 * video.MAX_SECONDS + 1 and idx[-1] == 1999 and idx[1] == 4
+    idx = video.frame_samples(running, fps=25, every=None)
+    assert len(idx) <= 25 * (video.MAX_SECONDS - video.HOLD_SECONDS) + 1 and idx[-1] == 1999 and idx[1] == 5
     fell = running.copy()
-    fell[100:] = 2  # falls at sample 100: 1 s more is 10 samples of 0.1 s
-    idx = video.frame_samples(cycle, fell, dt=0.004, fps=25, every=1)
-    assert idx[-1] == 110 and len(idx) == 111
+    fell[100:] = 2  # falls at sample 100; frozen after
+    assert np.array_equal(video.frame_samples(fell, fps=25, every=1), np.arange(101))
+    assert np.array_equal(video.frame_samples(fell, fps=25, every=30), [0, 30, 60, 90, 100])
 
 
 def error_of(capsys, *argv):
