@@ -23,6 +23,8 @@ needs_osmesa = pytest.mark.skipif(not HAS_OSMESA, reason="OSMesa (libOSMesa.so) 
 needs_extra = pytest.mark.skipif(not HAS_VIDEO_EXTRA, reason="the [video] extra (imageio, imageio-ffmpeg) is not installed")
 
 W, H = 160, 120
+# subprocess forks and execs at once (no Python runs in the child), so JAX's warning about fork does not apply.
+fork_ok = pytest.mark.filterwarnings("ignore:os.fork\\(\\) was called:RuntimeWarning")
 
 
 def write_run(run_dir, n=3, groups=("clean", "mass 4.189 kg")):
@@ -50,6 +52,7 @@ def render_cli(*args):
 
 
 @pytest.mark.timeout(150)
+@fork_ok
 @needs_osmesa
 @needs_extra
 def test_mp4_has_one_frame_per_sample_of_the_right_size(tmp_path):
@@ -69,6 +72,7 @@ def test_mp4_has_one_frame_per_sample_of_the_right_size(tmp_path):
 
 
 @pytest.mark.timeout(150)
+@fork_ok
 @needs_osmesa
 def test_gif_needs_only_pillow(tmp_path):
     write_run(tmp_path)
