@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run test bench viewer clean
+.PHONY: run sweep test bench viewer clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,6 +15,11 @@ $(STAMP): pyproject.toml
 ## run: offline SA training, 64 chains, paper settings (about 30 s on 2 cores)
 run: $(STAMP)
 	$(PY) -m mjx_biped.anneal --chains 64
+
+## sweep: the default temperature-schedule sweep (sweeps/schedules.toml; resumable, results/schedules/)
+SWEEP ?= sweeps/schedules.toml
+sweep: $(STAMP)
+	$(PY) -m mjx_biped.sweep $(SWEEP)
 
 ## test: the test suite
 test: $(STAMP)

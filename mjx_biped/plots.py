@@ -1,4 +1,4 @@
-"""Figures of a run: energy, temperature and acceptance by epoch (PNG, headless)."""
+"""Figures (PNG, headless): a run's energy, temperature and acceptance by epoch; a sweep's comparisons."""
 
 from __future__ import annotations
 
@@ -9,6 +9,23 @@ import warnings
 import numpy as np
 
 from mjx_biped import sa
+
+
+def _pyplot():
+    """matplotlib's pyplot on the headless Agg backend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def median_band(ax, x: np.ndarray, y: np.ndarray, label: str, **line) -> None:
+    """The median of ``y [len(x), chains]`` over chains as a line, its interquartile range as a band."""
+    q25, q50, q75 = np.percentile(y, [25, 50, 75], axis=1)
+    (drawn,) = ax.plot(x, q50, label=label, **line)
+    ax.fill_between(x, q25, q75, alpha=0.25, color=drawn.get_color(), lw=0)
 
 
 def read_metrics(path: str | pathlib.Path) -> dict[str, np.ndarray]:
@@ -25,22 +42,16 @@ def read_metrics(path: str | pathlib.Path) -> dict[str, np.ndarray]:
 
 def training_curves(metrics_csv: str | pathlib.Path, out_png: str | pathlib.Path, title: str = "") -> None:
     """Best energy (median, interquartile band, best chain), current energy, T and worse-move acceptance by epoch."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     m = read_metrics(metrics_csv)
     if not m:
         return
     epoch, best = m["epoch"], m["best_energy"]
-    q25, q50, q75 = np.percentile(best, [25, 50, 75], axis=1)
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # an epoch with no worse proposal: NaN
         worse_rate = np.nanmean(sa.acceptance_rate(m["worse_accepted"], m["worse"]), axis=1)
     fig, ax = plt.subplots(3, 1, figsize=(7, 7.5), sharex=True, constrained_layout=True)
-    ax[0].fill_between(epoch, q25, q75, alpha=0.3, label="interquartile range")
-    ax[0].plot(epoch, q50, label="median chain")
+    median_band(ax[0], epoch, best, "median chain, interquartile band")
     ax[0].plot(epoch, best.min(axis=1), label="best chain", lw=1)
     ax[0].plot(epoch, np.median(m["energy"], axis=1), "--", lw=1, label="current energy, median chain")
     ax[0].set_ylabel("energy (Eq. 3)")
@@ -54,5 +65,79 @@ def training_curves(metrics_csv: str | pathlib.Path, out_png: str | pathlib.Path
     ax[2].set_ylabel("worse moves accepted")
     ax[2].set_xlabel("epoch")
     fig.suptitle(title or f"{best.shape[1]} chains")
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+
+
+def energy_by_epoch(curves: dict[str, tuple[np.ndarray, np.ndarray]], out_png: str | pathlib.Path,
+                    title: str = "") -> None:
+    """The paper's Figure 1 over many seeds: energy by epoch per setting, median ± interquartile band.
+
+    Args:
+      curves: label → (best-so-far energy ``[E, C]``, current energy ``[E, C]``).
+      out_png: where to write.
+      title: the figure title.
+    """
+    plt = _pyplot()
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4.5), sharey=True, constrained_layout=True)
+    for label, (best, current) in curves.items():
+        epoch = np.arange(1, best.shape[0] + 1)
+        median_band(ax[0], epoch, best, label)
+        median_band(ax[1], epoch, current, label, lw=1)
+    for a, what in zip(ax, ("best energy so far", "current energy")):
+        a.set_xlabel("epoch")
+        a.set_title(what + " (median, interquartile band over seeds)", fontsize="medium")
+        a.set_yscale("log")
+    ax[0].set_ylabel("energy (Eq. 3)")
+    ax[0].legend(loc="best", fontsize="small")
+    fig.suptitle(title)
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+
+
+def converge_epochs(labels: list[str], median: np.ndarray, low: np.ndarray, high: np.ndarray,
+                    share: np.ndarray, censor: np.ndarray, out_png: str | pathlib.Path, title: str = "") -> None:
+    """Median epochs to converge per setting with its bootstrap 95 % interval (chains that never
+    converged count as ``censor``, i.e. epochs + 1), annotated with the share of seeds that converged."""
+    plt = _pyplot()
+    n = len(labels)
+    fig, ax = plt.subplots(figsize=(8, 1.2 + 0.32 * n), constrained_layout=True)
+    y = np.arange(n)[::-1]
+    ax.errorbar(median, y, xerr=[median - low, high - median], fmt="o", capsize=3)
+    for yi, m, s in zip(y, median, share):
+        ax.annotate(f"{s:.0%} converged", (m, yi), xytext=(6, 4), textcoords="offset points", fontsize="x-small")
+    ax.axvline(float(np.max(censor)), color="grey", ls=":", label="never converged (censored at epochs + 1)")
+    ax.set_yticks(y, labels, fontsize="small")
+    ax.set_xlabel("epochs to converge (median, bootstrap 95 % interval)")
+    ax.legend(loc="lower right", fontsize="x-small")
+    ax.set_title(title, fontsize="medium")
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+
+
+def heatmaps(panels: list[tuple[str, np.ndarray]], x: tuple[str, list], y: tuple[str, list],
+             out_png: str | pathlib.Path, title: str = "") -> None:
+    """One heat map per panel over two hyperparameters, each cell annotated with its value.
+
+    Args:
+      panels: (what the cells hold, values ``[len(y values), len(x values)]``; NaN = no setting).
+      x, y: (hyperparameter name, its values) of the columns and rows.
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 1.6 + 0.5 * len(y[1])),
+                             constrained_layout=True, squeeze=False)
+    for ax, (what, values) in zip(axes[0], panels):
+        image = ax.imshow(values, aspect="auto", cmap="viridis_r")
+        for (i, j), v in np.ndenumerate(values):
+            if np.isfinite(v):
+                dark = image.norm(v) > 0.5  # viridis_r: high values are dark
+                ax.text(j, i, f"{v:.3g}", ha="center", va="center", fontsize="x-small", color="w" if dark else "k")
+        ax.set_xticks(range(len(x[1])), [f"{v:g}" if isinstance(v, float) else str(v) for v in x[1]])
+        ax.set_yticks(range(len(y[1])), [f"{v:g}" if isinstance(v, float) else str(v) for v in y[1]])
+        ax.set_xlabel(x[0])
+        ax.set_ylabel(y[0])
+        ax.set_title(what, fontsize="medium")
+        fig.colorbar(image, ax=ax)
+    fig.suptitle(title)
     fig.savefig(out_png, dpi=110)
     plt.close(fig)
