@@ -71,7 +71,7 @@ DYNAMIC = frozenset({"seed", "t0", "delta_t", "temp_var", "delta_epoch", "t_rehe
 # Fields that do not change a chain's trajectory (only how long or how it is cut into chunks).
 NOT_IDENTITY = frozenset({"seed", "chains", "epochs", "chunk_epochs", "checkpoint_every"})
 TASKS = ("offline",)
-SWEEP_KEYS = {"description": str, "task": str, "out": str, "baseline": str, "heatmap": list,
+SWEEP_KEYS = {"description": str, "claim": str, "task": str, "out": str, "baseline": str, "heatmap": list,
               "thresholds": list, "group_chains": int, "grid": dict, "setting": list}
 OUTPUTS = ("curves.npz", "summary.csv", "energy_by_epoch.png", "epochs_to_converge.png", "REPORT.md")
 PROG = "python -m mjx_biped.sweep"
@@ -98,6 +98,8 @@ class Sweep:
       thresholds: extra convergence thresholds for REPORT.md.
       group_chains: the most settings × chains packed into one call.
       description: free text for the report.
+      claim: a claim that each setting converges faster than the baseline
+        (REPORT.md opens with its verdict).
     """
 
     source: str
@@ -112,6 +114,7 @@ class Sweep:
     thresholds: tuple[float, ...] = ()
     group_chains: int = 64
     description: str = ""
+    claim: str = ""
 
     @property
     def name(self) -> str:
@@ -201,6 +204,8 @@ def parse(data: dict, source: str = "sweep", text: str = "") -> Sweep:
     if task not in TASKS:
         raise SweepError(f"{where}task: unknown task {task!r} (known: {', '.join(TASKS)})")
     fixed = _fields({k: v for k, v in data.items() if k not in SWEEP_KEYS}, where)
+    for key, value in fixed.items():
+        _checked(training.RunConfig(**{key: value}), f"{where}{key} = {_show(value)}")
     base = _checked(training.RunConfig(**fixed), f"{where}top-level fields")
 
     grid_table = data.get("grid")
@@ -251,6 +256,8 @@ def parse(data: dict, source: str = "sweep", text: str = "") -> Sweep:
         seen[config] = label
 
     baseline = data.get("baseline")
+    if "claim" in data and baseline is None:
+        raise SweepError(f"{where}claim: needs a baseline to compare against")
     if baseline is not None and baseline not in labels:
         raise SweepError(f"{where}baseline: no setting is labelled {baseline!r} (labels: {', '.join(map(repr, labels))})")
     heatmap = data.get("heatmap")
@@ -268,7 +275,7 @@ def parse(data: dict, source: str = "sweep", text: str = "") -> Sweep:
                  configs=tuple(configs), labels=tuple(labels), grid=tuple(grid), n_grid=n_grid,
                  baseline=None if baseline is None else labels.index(baseline),
                  heatmap=None if heatmap is None else tuple(heatmap), thresholds=thresholds,
-                 group_chains=group_chains, description=data.get("description", ""))
+                 group_chains=group_chains, description=data.get("description", ""), claim=data.get("claim", ""))
 
 
 def load(path: str | pathlib.Path) -> Sweep:
@@ -490,7 +497,8 @@ class Outcome(NamedTuple):
 
 def _plan_digest(sweep: Sweep, groups) -> str:
     return _digest({"groups": [g.id for g in groups], "labels": sweep.labels, "baseline": sweep.baseline,
-                    "heatmap": sweep.heatmap, "thresholds": sweep.thresholds, "description": sweep.description})
+                    "heatmap": sweep.heatmap, "thresholds": sweep.thresholds, "description": sweep.description,
+                    "claim": sweep.claim})
 
 
 def _is_current(sweep: Sweep, groups) -> bool:
@@ -730,8 +738,23 @@ def convergence_sentence(a: Setting, b: Setting, threshold: float | None = None)
     t = mann_whitney(ca, cb)
     return (f"Epochs until the best energy is ≤ {tau:g}: **{a.label}** {_conv_text(a, ca)} against "
             f"**{b.label}** {_conv_text(b, cb)}; Mann–Whitney U = {t.u:g}, two-sided p = {_p_text(t.p)}; "
-            f"a {a.label} chain converges first with probability {t.less:.2f} (rank-biserial r = {t.rank_biserial:+.2f}): "
+            f"a chain of {a.label} converges first with probability {t.less:.2f} (rank-biserial r = {t.rank_biserial:+.2f}): "
             f"{_verdict(t, a.label, b.label, 'converges faster', 'converges slower')}.")
+
+
+def claim_verdict(a: Setting, b: Setting) -> str:
+    """Whether ``a`` converges faster than ``b`` (the primary threshold), with the test's numbers."""
+    ca, cb = a.epochs_to_converge, b.epochs_to_converge
+    t = mann_whitney(ca, cb)
+    if math.isfinite(t.p) and t.p < 0.05:
+        verdict = "**Supported**" if t.less > 0.5 else "**Contradicted**"
+    else:
+        verdict = "**Not shown** (no significant difference)"
+    return (f"{verdict} for **{a.label}** against **{b.label}**: {_conv_text(a, ca)} against {_conv_text(b, cb)} "
+            f"(best energy ≤ {a.config.target_energy:g}); Mann–Whitney p = {_p_text(t.p)}, "
+            f"P({a.label} converges first) = {t.less:.2f}, rank-biserial r = {t.rank_biserial:+.2f}; "
+            f"best energy after {a.config.epochs} epochs {np.median(a.data['final_energy']):.4f} against "
+            f"{np.median(b.data['final_energy']):.4f} (medians).")
 
 
 def energy_sentence(a: Setting, b: Setting) -> str:
@@ -741,7 +764,7 @@ def energy_sentence(a: Setting, b: Setting) -> str:
     iqr = lambda e: "–".join(f"{q:.4f}" for q in np.percentile(e, [25, 75]))
     return (f"Best energy after {a.config.epochs} epochs: **{a.label}** median {np.median(ea):.4f} (IQR {iqr(ea)}) "
             f"against **{b.label}** {np.median(eb):.4f} (IQR {iqr(eb)}); Mann–Whitney p = {_p_text(t.p)}; "
-            f"a {a.label} chain ends lower with probability {t.less:.2f} (rank-biserial r = {t.rank_biserial:+.2f}): "
+            f"a chain of {a.label} ends lower with probability {t.less:.2f} (rank-biserial r = {t.rank_biserial:+.2f}): "
             f"{_verdict(t, a.label, b.label, 'reaches lower energies', 'ends higher')}.")
 
 
@@ -751,8 +774,8 @@ def acceptance_sentence(s: Setting, row: dict) -> str:
     pct = lambda x: "n/a" if not math.isfinite(x) else f"{x:.1%}"
     temps = s.data["temperature"]
     return (f"**{s.label}** accepts {pct(row['worse_acceptance_start'])} of worse proposals in epochs 1–{w} "
-            f"(T = {temps[0]:.3g} to {temps[w - 1]:.3g}), {pct(row['worse_acceptance_end'])} in epochs {e - w + 1}–{e} "
-            f"(T = {temps[-w]:.3g} to {temps[-1]:.3g}) and {pct(row['worse_acceptance_all'])} over the whole run.")
+            f"(T = {temps[0]:.4g} to {temps[w - 1]:.4g}), {pct(row['worse_acceptance_end'])} in epochs {e - w + 1}–{e} "
+            f"(T = {temps[-w]:.4g} to {temps[-1]:.4g}) and {pct(row['worse_acceptance_all'])} over the whole run.")
 
 
 def is_paper_schedule(config: training.RunConfig) -> bool:
@@ -785,6 +808,11 @@ def report_md(sweep: Sweep, settings: list[Setting], rows: list[dict]) -> str:
               f"chain (as a tie among the censored). Intervals: percentile bootstrap of the median (2000 resamples). "
               f"Effect size: the probability that a chain of the first setting converges first (ties ½), "
               f"and the rank-biserial r = 2·P − 1. Acceptance is of worse proposals (ΔE > 0), pooled over seeds.", ""]
+    if sweep.claim:
+        lines += ["## The claim", "", f"> {sweep.claim.strip()}", ""]
+        for s in (x for x in settings if x is not base):
+            lines.append(f"- {claim_verdict(s, base)}")
+        lines.append("")
     if base is not None:
         others = [s for s in settings if s is not base]
         lines += [f"## Against the baseline, {base.label}", ""]
