@@ -832,12 +832,11 @@ def report_md(sweep: Sweep, settings: list[Setting], rows: list[dict]) -> str:
                      f"between the two, Mann–Whitney p = {_p_text(t.p)} (rank-biserial r = {t.rank_biserial:+.2f})")
     lines += [sentence + ".", ""]
     lines += ["## Acceptance of worse moves", ""]
-    shown = []
-    for s in [*(x for x in settings if is_paper_schedule(x.config)), top, *([base] if base is not None else [])]:
-        if s not in shown:
-            shown.append(s)
-            note = " (the paper's schedule)" if is_paper_schedule(s.config) else ""
-            lines.append(f"- {acceptance_sentence(s, rows[s.index])[:-1]}{note}.")
+    picked = [*(x.index for x in settings if is_paper_schedule(x.config)), top.index,
+              *([base.index] if base is not None else [])]
+    for s in (settings[i] for i in dict.fromkeys(picked)):
+        note = " (the paper's schedule)" if is_paper_schedule(s.config) else ""
+        lines.append(f"- {acceptance_sentence(s, rows[s.index])[:-1]}{note}.")
     lines += ["", "## All settings", "",
               "| setting | converged | epochs to converge, median [95 % CI] | best energy, median (IQR) | stable postures "
               "| worse accepted, start → end |", "|---|---|---|---|---|---|"]
@@ -892,8 +891,8 @@ def write_outputs(sweep: Sweep, groups, results: dict[str, dict]) -> None:
     curves["labels"] = np.array(sweep.labels)
     atomic_write(out / "curves.npz", lambda tmp: np.savez_compressed(tmp, **curves))
     _write_text(out / "summary.csv", summary_csv(sweep, settings, rows))
-    shown = settings if len(settings) <= 6 else list(dict.fromkeys(
-        [*([settings[sweep.baseline]] if sweep.baseline is not None else []), *fastest(settings)[:5]]))
+    picked = [*([sweep.baseline] if sweep.baseline is not None else []), *(s.index for s in fastest(settings)[:5])]
+    shown = settings if len(settings) <= 6 else [settings[i] for i in dict.fromkeys(picked)]
     _plot(out, "energy_by_epoch.png", lambda p: plots.energy_by_epoch(
         {s.label: (s.data["best_energy"], s.data["energy"]) for s in shown}, p,
         title=f"sweep {sweep.name}: energy by epoch" + ("" if len(shown) == len(settings) else " (baseline and 5 fastest)")))

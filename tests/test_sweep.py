@@ -9,7 +9,7 @@ from scipy import stats
 
 from mjx_biped import sweep, training
 
-# 5 settings of one static shape (4 chains, K = 10, 10 epochs), 2 per group: 3 groups,
+# 7 settings of one static shape (4 chains, K = 10, 10 epochs), 2 per group: 4 groups,
 # the last padded, all one compiled program.
 TINY = """
 out = "{out}"
@@ -32,7 +32,7 @@ greedy = true
 """
 
 
-def tiny_file(tmp_path, name="tiny", t0="[0.001, 1000.0]", delta_epoch="[0, 5]"):
+def tiny_file(tmp_path, name="tiny", t0="[0.001, 1.0, 1000.0]", delta_epoch="[0, 5]"):
     path = tmp_path / f"{name}.toml"
     path.write_text(TINY.format(out=tmp_path / name, t0=t0, delta_epoch=delta_epoch))
     return path
@@ -61,9 +61,9 @@ def test_outputs(full):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     rows = (out / "summary.csv").read_text().splitlines()
     assert rows[0].split(",")[:5] == ["setting", "label", "t0", "delta_epoch", "greedy"]
-    assert len(rows) == 1 + 5 and rows[-1].split(",")[1] == "greedy"
+    assert len(rows) == 1 + 7 and rows[-1].split(",")[1] == "greedy"
     report = (out / "REPORT.md").read_text()
-    assert report.count("Mann–Whitney") >= 4 * 3 and "censored at epochs + 1" in report
+    assert report.count("Mann–Whitney") >= 6 * 3 and "censored at epochs + 1" in report
     assert all(label in report for label in full.labels)
     c = curves(out)
     assert list(c) == list(full.labels)
@@ -86,12 +86,12 @@ def test_convergence_epochs_from_the_curves_match_the_engine(full):
 def test_stopped_after_the_first_group_and_resumed_gives_the_same_table(full, tmp_path):
     sw = sweep.load(tiny_file(tmp_path))
     first = sweep.run(sw, progress=False, max_groups=1)
-    assert (first.computed, first.complete, first.groups) == (1, False, 3)
+    assert (first.computed, first.complete, first.groups) == (1, False, 4)
     assert not (sw.out / "summary.csv").exists() and len(list((sw.out / "groups").iterdir())) == 1
     done_group = next((sw.out / "groups").iterdir())
     before = done_group.read_bytes()
     second = sweep.run(sw, progress=False)
-    assert (second.computed, second.complete) == (2, True)
+    assert (second.computed, second.complete) == (3, True)
     assert done_group.read_bytes() == before  # not recomputed
     for name in ("summary.csv", "REPORT.md"):
         assert (sw.out / name).read_text() == (full.out / name).read_text(), name
@@ -103,7 +103,7 @@ def test_stopped_after_the_first_group_and_resumed_gives_the_same_table(full, tm
 
 def test_a_setting_does_not_depend_on_its_group(full, tmp_path):
     """Reordered grids pack the settings into other groups and slots: every setting's chains are unchanged."""
-    sw = sweep.load(tiny_file(tmp_path, t0="[1000.0, 0.001]", delta_epoch="[5, 0]"))
+    sw = sweep.load(tiny_file(tmp_path, t0="[1000.0, 1.0, 0.001]", delta_epoch="[5, 0]"))
     assert [g.members for g in sweep.plan(sw)] == [g.members for g in sweep.plan(full)]
     assert sw.labels != full.labels and set(sw.labels) == set(full.labels)
     sweep.run(sw, progress=False)
@@ -197,7 +197,7 @@ def test_cli_process_exit_code_help_and_plan(tmp_path):
     assert p.returncode == 0 and "TOML" in p.stdout and "--max-groups" in p.stdout
     p = subprocess.run([sys.executable, "-m", "mjx_biped.sweep", str(tiny_file(tmp_path)), "--plan"],
                        capture_output=True, text=True, timeout=120)
-    assert p.returncode == 0 and "5 settings, 3 groups" in p.stdout and not (tmp_path / "tiny").exists()
+    assert p.returncode == 0 and "7 settings, 4 groups" in p.stdout and not (tmp_path / "tiny").exists()
 
 
 def test_shipped_sweep_files_parse():
