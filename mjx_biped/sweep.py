@@ -68,8 +68,8 @@ FIELDS = typing.get_type_hints(training.RunConfig)
 # field, including ones added later, is treated as a static shape.
 DYNAMIC = frozenset({"seed", "t0", "delta_t", "temp_var", "delta_epoch", "t_reheat", "limits_w", "limits_v",
                      "alpha", "beta", "greedy", "target_energy"})
-# Fields that do not change a chain's trajectory (only how long or how it is cut into chunks).
-NOT_IDENTITY = frozenset({"seed", "chains", "epochs", "chunk_epochs", "checkpoint_every"})
+# Fields that do not change a chain's trajectory (how long, how it is cut into chunks, what counts as converged).
+NOT_IDENTITY = frozenset({"seed", "chains", "epochs", "chunk_epochs", "checkpoint_every", "target_energy"})
 TASKS = ("offline",)
 SWEEP_KEYS = {"description": str, "claim": str, "task": str, "out": str, "baseline": str, "heatmap": list,
               "thresholds": list, "group_chains": int, "grid": dict, "setting": list}
@@ -307,8 +307,8 @@ def run_seed(config: training.RunConfig) -> int:
 
     The identity is every field that changes a chain's trajectory and differs
     from its default (so a field added later with a default changes nothing).
-    Chains, epochs and chunking are left out: the first chains and epochs of a
-    larger sweep are those of a smaller one.
+    Chains, epochs, chunking and the convergence threshold are left out: the
+    first chains and epochs of a larger sweep are those of a smaller one.
     """
     identity = {k: v for k, v in dataclasses.asdict(config).items()
                 if k not in NOT_IDENTITY and v != getattr(DEFAULT, k)}
@@ -900,7 +900,8 @@ def write_outputs(sweep: Sweep, groups, results: dict[str, dict]) -> None:
         [s.label for s in settings], np.array([r["converge_epoch_median"] for r in rows]),
         np.array([r["converge_epoch_ci_low"] for r in rows]), np.array([r["converge_epoch_ci_high"] for r in rows]),
         np.array([r["converged_share"] for r in rows]), np.array([s.config.epochs + 1 for s in settings]), p,
-        title=f"sweep {sweep.name}: epochs to converge (best energy ≤ target)"))
+        title=f"sweep {sweep.name}: epochs until the best energy is ≤ "
+              f"{'/'.join(sorted({f'{s.config.target_energy:g}' for s in settings}))}"))
     outputs = list(OUTPUTS)
     if sweep.heatmap is not None:
         panels, x, y = _heatmap_panels(sweep, settings)
