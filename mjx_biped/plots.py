@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import pathlib
 import warnings
+from typing import Callable
 
 import numpy as np
 
@@ -115,23 +116,24 @@ def converge_epochs(labels: list[str], median: np.ndarray, low: np.ndarray, high
     plt.close(fig)
 
 
-def heatmaps(panels: list[tuple[str, np.ndarray]], x: tuple[str, list], y: tuple[str, list],
+def heatmaps(panels: list[tuple[str, np.ndarray, Callable[[float], str]]], x: tuple[str, list], y: tuple[str, list],
              out_png: str | pathlib.Path, title: str = "") -> None:
     """One heat map per panel over two hyperparameters, each cell annotated with its value.
 
     Args:
-      panels: (what the cells hold, values ``[len(y values), len(x values)]``; NaN = no setting).
+      panels: (what the cells hold, values ``[len(y values), len(x values)]`` (NaN: no setting),
+        how to print a cell's value).
       x, y: (hyperparameter name, its values) of the columns and rows.
     """
     plt = _pyplot()
     fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 1.6 + 0.5 * len(y[1])),
                              constrained_layout=True, squeeze=False)
-    for ax, (what, values) in zip(axes[0], panels):
+    for ax, (what, values, text) in zip(axes[0], panels):
         image = ax.imshow(values, aspect="auto", cmap="viridis_r")
         for (i, j), v in np.ndenumerate(values):
             if np.isfinite(v):
                 dark = image.norm(v) > 0.5  # viridis_r: high values are dark
-                ax.text(j, i, f"{v:.3g}", ha="center", va="center", fontsize="x-small", color="w" if dark else "k")
+                ax.text(j, i, text(v), ha="center", va="center", fontsize="x-small", color="w" if dark else "k")
         ax.set_xticks(range(len(x[1])), [f"{v:g}" if isinstance(v, float) else str(v) for v in x[1]])
         ax.set_yticks(range(len(y[1])), [f"{v:g}" if isinstance(v, float) else str(v) for v in y[1]])
         ax.set_xlabel(x[0])

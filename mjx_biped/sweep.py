@@ -128,6 +128,8 @@ def _describe(hint) -> str:
     origin, args = typing.get_origin(hint), typing.get_args(hint)
     if origin in (types.UnionType, typing.Union):
         return " or ".join(_describe(a) for a in args if a is not type(None))
+    if origin is typing.Literal:
+        return "one of " + ", ".join(map(repr, args))
     if origin is tuple:
         if len(args) == 2 and args[1] is Ellipsis:
             return f"a list of {_describe(args[0]).removeprefix('a ').removeprefix('an ')}s"
@@ -144,6 +146,9 @@ def _coerce(value: Any, hint, where: str) -> Any:
                 return _coerce(value, option, where)
             except SweepError:
                 pass
+    elif origin is typing.Literal:
+        if value in args and not isinstance(value, bool):
+            return value
     elif origin is tuple and isinstance(value, list):
         item_hints = [args[0]] * len(value) if len(args) == 2 and args[1] is Ellipsis else list(args)
         if len(item_hints) == len(value):
@@ -496,9 +501,17 @@ class Outcome(NamedTuple):
 
 
 def _plan_digest(sweep: Sweep, groups) -> str:
-    return _digest({"groups": [g.id for g in groups], "labels": sweep.labels, "baseline": sweep.baseline,
+    """What the outputs were made from: the groups, the report's keys, and the analysis code (this module, plots)."""
+    code = [hashlib.sha256(pathlib.Path(m).read_bytes()).hexdigest() for m in (__file__, _plots_file())]
+    return _digest({"code": code, "groups": [g.id for g in groups], "labels": sweep.labels, "baseline": sweep.baseline,
                     "heatmap": sweep.heatmap, "thresholds": sweep.thresholds, "description": sweep.description,
                     "claim": sweep.claim})
+
+
+def _plots_file() -> str:
+    from mjx_biped import plots
+
+    return plots.__file__
 
 
 def _is_current(sweep: Sweep, groups) -> bool:
@@ -771,7 +784,7 @@ def energy_sentence(a: Setting, b: Setting) -> str:
 def acceptance_sentence(s: Setting, row: dict) -> str:
     """One sentence: the share of worse proposals accepted at the start, at the end and over the run."""
     w, e = _window(s.config.epochs), s.config.epochs
-    pct = lambda x: "n/a" if not math.isfinite(x) else f"{x:.1%}"
+    pct = lambda x: "n/a" if not math.isfinite(x) else f"{x:.4%}" if 0.999 < x < 1 else f"{x:.1%}"
     temps = s.data["temperature"]
     return (f"**{s.label}** accepts {pct(row['worse_acceptance_start'])} of worse proposals in epochs 1–{w} "
             f"(T = {temps[0]:.4g} to {temps[w - 1]:.4g}), {pct(row['worse_acceptance_end'])} in epochs {e - w + 1}–{e} "
@@ -807,7 +820,10 @@ def report_md(sweep: Sweep, settings: list[Setting], rows: list[dict]) -> str:
               f"is censored at epochs + 1, so medians and the Mann–Whitney U test rank it after every converged "
               f"chain (as a tie among the censored). Intervals: percentile bootstrap of the median (2000 resamples). "
               f"Effect size: the probability that a chain of the first setting converges first (ties ½), "
-              f"and the rank-biserial r = 2·P − 1. Acceptance is of worse proposals (ΔE > 0), pooled over seeds.", ""]
+              f"and the rank-biserial r = 2·P − 1. Acceptance is of worse proposals (ΔE > 0), pooled over seeds."
+              + (f" p-values are per comparison, not corrected for the {len(settings) - 1} comparisons with the "
+                 f"baseline (Bonferroni: 0.05/{len(settings) - 1} = {0.05 / (len(settings) - 1):.2g})."
+                 if base is not None and len(settings) > 2 else ""), ""]
     if sweep.claim:
         lines += ["## The claim", "", f"> {sweep.claim.strip()}", ""]
         for s in (x for x in settings if x is not base):
@@ -875,8 +891,9 @@ def _heatmap_panels(sweep: Sweep, settings: list[Setting]):
             cell = [s for s in settings[:sweep.n_grid] if getattr(s.config, kx) == x and getattr(s.config, ky) == y]
             conv[i, j] = np.median(np.concatenate([s.epochs_to_converge for s in cell]))
             energy[i, j] = np.median(np.concatenate([s.data["final_energy"] for s in cell]))
-    return [("epochs to converge (median over seeds and other keys)", conv),
-            ("best energy (median)", energy)], (kx, list(xs)), (ky, list(ys))
+    epochs = max(s.config.epochs for s in settings)
+    return [("epochs to converge (median over seeds and other keys)", conv, lambda v: _epochs_text(v, epochs)),
+            ("best energy (median)", energy, lambda v: f"{v:.3g}")], (kx, list(xs)), (ky, list(ys))
 
 
 def write_outputs(sweep: Sweep, groups, results: dict[str, dict]) -> None:
