@@ -63,11 +63,14 @@ from mjx_biped import training
 
 DEFAULT = training.RunConfig()
 FIELDS = typing.get_type_hints(training.RunConfig)
-# Fields that only enter the traced settings (sa.Settings) or the chain keys:
-# settings differing in nothing else share one compiled program.  Any other
-# field, including ones added later, is treated as a static shape.
+# Fields that only enter the traced settings (sa.Settings), the chain keys or the
+# state's values, each made per setting: settings differing in nothing else share
+# one compiled program.  Any other field, including ones added later, is treated
+# as a static shape.  (t0_acceptance … ladder_top: the automatic T0 and the
+# replica-exchange ladder of issue 4, where RunConfig has them.)
 DYNAMIC = frozenset({"seed", "t0", "delta_t", "temp_var", "delta_epoch", "t_reheat", "limits_w", "limits_v",
-                     "alpha", "beta", "greedy", "target_energy"})
+                     "alpha", "beta", "greedy", "target_energy", "t0_acceptance", "t0_samples", "t0_pilots",
+                     "ladder_top"}) & set(FIELDS)
 # Fields that do not change a chain's trajectory (how long, how it is cut into chunks, what counts as converged).
 NOT_IDENTITY = frozenset({"seed", "chains", "epochs", "chunk_epochs", "checkpoint_every", "target_energy"})
 TASKS = ("offline",)
@@ -439,13 +442,31 @@ def _counts_dtype(k: int):
     return np.uint8 if k < 2 ** 8 else np.uint16 if k < 2 ** 16 else np.int32
 
 
+def _start(config: training.RunConfig, runner) -> tuple:
+    """A setting's settings ``[1]`` and state ``[1, C]`` at epoch 0, made as a single run makes them.
+
+    Where ``training.start`` exists (it resolves an automatic T0), it is used;
+    otherwise ``RunConfig.settings`` and ``training.init_state``.
+    """
+    if hasattr(training, "start"):
+        return training.start(config, runner)
+    settings = config.settings()
+    return settings, training.init_state(config, runner, settings)
+
+
+def _exchange(static: training.RunConfig):
+    """The replica-exchange swap round of a static shape (``training.make_exchange``), or None."""
+    return training.make_exchange(static) if hasattr(training, "make_exchange") else None
+
+
 def run_group(sweep: Sweep, group: Group, on_chunk: Callable[[int], None] = lambda n: None) -> dict[str, np.ndarray]:
     """Runs one group to the end; returns its arrays (settings first, ``[S, ...]``).
 
-    Each member's state is made by ``training.init_state`` of its own
-    ``RunConfig`` (seed = ``run_seed``), exactly as a single run makes it;
-    then all are stacked along S and run in chunks of ``chunk_epochs``.
-    ``on_chunk(proposals)`` is called after each chunk (the progress bar).
+    Each member's settings and state are made from its own ``RunConfig``
+    (seed = ``run_seed``), exactly as a single run makes them; then all are
+    stacked along S and run in chunks of ``chunk_epochs`` (ending at each
+    replica-exchange round, where the config has one, as ``training.train``
+    does).  ``on_chunk(proposals)`` is called after each chunk (the progress bar).
     """
     import jax
     import jax.numpy as jnp
@@ -453,17 +474,20 @@ def run_group(sweep: Sweep, group: Group, on_chunk: Callable[[int], None] = lamb
     members = group.members + group.members[-1:] * (group.slots - len(group.members))
     runs = _runs(sweep, members)
     runner, report = _engine(group.static)
-    per_setting = [c.settings() for c in runs]
     stack = lambda trees: jax.tree.map(lambda *xs: jnp.concatenate(xs, 0), *trees)
-    settings = stack(per_setting)
-    state = stack([training.init_state(c, runner, s) for c, s in zip(runs, per_setting)])
+    settings, state = (stack(parts) for parts in zip(*(_start(c, runner) for c in runs)))
     static = group.static
+    swap = _exchange(static)
     infos, epoch = [], 0
     while epoch < static.epochs:
         n = min(static.chunk_epochs - epoch % static.chunk_epochs, static.epochs - epoch)
+        if swap is not None:
+            n = min(n, static.exchange_every - epoch % static.exchange_every)
         state, info = runner.run(state, settings, n_epochs=n)
         infos.append(jax.tree.map(np.asarray, info))  # leaves [n, S, C]
         epoch += n
+        if swap is not None and epoch % static.exchange_every == 0:
+            state = swap(state, settings)[0]
         on_chunk(n * len(runs) * static.chains * static.k)
     real = len(group.members)
     info = jax.tree.map(lambda *xs: np.moveaxis(np.concatenate(xs, 0), 0, 1)[:real], *infos)  # [S, E, C]
