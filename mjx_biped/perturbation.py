@@ -27,6 +27,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from mjx_biped.model import MODEL_PATH
+
 LOADED_BODY = "right_radius"
 LOAD_SITE = "right_hand"
 SPHERE_RADIUS = 0.1
@@ -51,6 +53,20 @@ def make(tilt_deg=0.0, added_mass=0.0) -> Perturbation:
     return Perturbation(jnp.deg2rad(jnp.asarray(tilt_deg, jnp.float32)), jnp.asarray(added_mass, jnp.float32))
 
 
+def native(m: mujoco.MjModel, tilt_deg: float = 0.0, added_mass: float = 0.0) -> mujoco.MjModel:
+    """The same perturbation for native MuJoCo: a copy of ``m`` with rotated gravity and the sphere as a geom."""
+    spec = mujoco.MjSpec.from_file(str(MODEL_PATH))
+    if added_mass:
+        site = m.site(LOAD_SITE)
+        spec.body(LOADED_BODY).add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[SPHERE_RADIUS, 0, 0],
+                                        pos=site.pos, mass=added_mass, contype=0, conaffinity=0,
+                                        rgba=[0.8, 0.3, 0.2, 1])
+    out = spec.compile()
+    tilt, g = np.deg2rad(tilt_deg), float(-m.opt.gravity[2])
+    out.opt.gravity[:] = g * np.array([0.0, -np.sin(tilt), -np.cos(tilt)])
+    return out
+
+
 def gravity(tilt: jax.Array, g: float = 9.81) -> jax.Array:
     """Gravity ``[3]`` in the frame of a floor tilted by ``tilt`` about X."""
     return g * jnp.stack([jnp.zeros_like(tilt), -jnp.sin(tilt), -jnp.cos(tilt)])
@@ -65,7 +81,7 @@ class Overrides:
     """
 
     body: int
-    ancestors: tuple[int, ...]  # bodies whose subtree contains ``body`` (incl. it)
+    ancestors: tuple[int, ...]  # bodies whose subtree contains ``body`` (it, ..., the world)
     offset: float  # distance of the sphere's centre from the body's COM (m)
     direction: tuple[float, float, float]  # unit vector from COM to sphere, body frame
     axis: int  # the principal axis of the body's inertial frame along ``direction``
@@ -83,10 +99,10 @@ class Overrides:
         axis = int(np.argmax(np.abs(local)))
         if np.abs(np.delete(local, axis)).max() > 1e-9:
             raise ValueError(f"site {LOAD_SITE!r} must lie on a principal axis of {LOADED_BODY!r}")
-        ancestors, b = [], body
+        ancestors, b = [body], body
         while b > 0:
-            ancestors.append(b)
             b = int(m.body_parentid[b])
+            ancestors.append(b)
         offset = float(np.linalg.norm(local))
         direction = tuple(float(x) for x in r.reshape(3, 3)[:, axis] * np.sign(local[axis]))
         return cls(body, tuple(ancestors), offset, direction, axis, float(-m.opt.gravity[2]))
