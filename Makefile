@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run online test bench viewer video clean
+.PHONY: run online sweep test bench viewer video clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -19,6 +19,11 @@ run: $(STAMP)
 ## online: online training in MJX physics, frontal leg raise, clean / 1 deg tilt / +4.189 kg
 online: $(STAMP)
 	$(PY) -m mjx_biped.online --motion frontal
+
+## sweep: the default temperature-schedule sweep (sweeps/schedules.toml; resumable, results/schedules/)
+SWEEP ?= sweeps/schedules.toml
+sweep: $(STAMP)
+	$(PY) -m mjx_biped.sweep $(SWEEP)
 
 ## test: the test suite
 test: $(STAMP)
