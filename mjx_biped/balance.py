@@ -10,8 +10,12 @@ One control cycle of one robot (``step``; the whole batch is ``vmap``-ped):
 2. Algorithm 3: each network's error is ``α·|target − output| + β·cm`` (cm:
    distance of the COM of the *commanded* posture — the target with the
    network joints replaced by their outputs — from the left sole's centre, by
-   ``kinematics`` for the nominal robot with the support foot flat).  The
-   energy annealed is the largest of the eight errors.  A target is learned
+   ``kinematics`` for the nominal robot with the support foot flat; in single
+   support anchored to the measurement: the measured ground COM plus the
+   change the kinematics predicts from the present joint positions to the
+   commanded posture.  Without the anchor the kinematic cm of the raised leg
+   grows past what Δe allows — robots stood balanced but stopped learning at
+   targets 15–24 of 50).  The energy annealed is the largest of the eight errors.  A target is learned
    once, when it becomes current: while the error is above Δe, the networks
    are annealed by ``sa.make_kernel``'s step (all eight networks are one
    parameter vector; a proposal changes one weight), at most ``max_epochs``
@@ -137,6 +141,7 @@ class Task(NamedTuple):
 
     x: jax.Array  # [44] network inputs
     target: jax.Array  # [20] target posture
+    com_offset: jax.Array  # [2] single support: measured ground COM − kinematic COM of the present joints; else 0
     weights: offline.Weights
 
 
@@ -275,7 +280,7 @@ def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
     def energy(params, task: Task):
         out = outputs(params, task.x)
         posture = task.target.at[net_slot].set(out)
-        cm = jnp.sqrt(jnp.sum(com_kin(posture)[:2] ** 2))
+        cm = jnp.sqrt(jnp.sum((com_kin(posture)[:2] + task.com_offset) ** 2))
         w = task.weights
         return w.alpha * jnp.max(jnp.abs(task.target[net_slot] - out)) + w.beta * cm
 
@@ -301,7 +306,9 @@ def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
 
     def task_of(robot: Robot, obs: Observation, settings: Settings) -> Task:
         target = settings.motion[robot.target]
-        return Task(inputs(obs, target), target, settings.sa.task)
+        present = jnp.zeros(len(model.DOF_NAMES), jnp.float32).at[moving].set(obs.joints)
+        offset = jnp.where(single_support(obs), obs.com - com_kin(present)[:2], 0.0)
+        return Task(inputs(obs, target), target, offset, settings.sa.task)
 
     def single_support(obs: Observation):
         return jnp.sum(obs.sensors[4:]) <= controller.min_support_load * weight
