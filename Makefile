@@ -20,9 +20,10 @@ run: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
-## bench: side-by-side benchmarks; writes the table into BENCHMARKS.md
+## bench: side-by-side benchmarks (offline SA, online loop vs native MuJoCo); writes their tables into BENCHMARKS.md
 bench: $(STAMP)
 	$(PY) benchmarks/offline.py --write BENCHMARKS.md
+	$(PY) benchmarks/online.py --write BENCHMARKS.md
 
 ## viewer: open the model in MuJoCo's viewer (needs a display)
 viewer: $(STAMP)

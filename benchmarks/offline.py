@@ -28,7 +28,6 @@ import json
 import math
 import os
 import platform
-import resource
 import shlex
 import statistics
 import subprocess
@@ -40,6 +39,7 @@ import jax
 import mujoco
 import numpy as np
 
+from common import code_version, cpu_model, peak_rss_mib, spread, write_section
 from mjx_biped import devices, model, offline, training
 
 CHAINS = (1, 8, 64, 256)
@@ -77,9 +77,6 @@ def log(msg: str) -> None:
     print(f"[offline-bench] {msg}", file=sys.stderr, flush=True)
 
 
-def peak_rss_mib() -> float:
-    """This process's peak resident set size (``ru_maxrss`` is KiB on Linux)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 # --- The NumPy baseline: MLP, forward kinematics, energy, SA loop -------------------------------
@@ -317,28 +314,10 @@ def run_worker(chains: int, quick: bool, one_device: bool = False) -> dict:
 
 # --- Report --------------------------------------------------------------------------------------
 
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
-    except OSError:
-        names = []
-    return names[0] if names else platform.processor() or "unknown CPU"
 
 
-def code_version() -> str:
-    """The git commit of the package measured, marked when ``mjx_biped/`` has uncommitted changes."""
-    here = os.path.dirname(os.path.abspath(__file__))
-    git = lambda *a: subprocess.run(["git", *a], cwd=here, capture_output=True, text=True).stdout.strip()
-    try:
-        commit, dirty = git("rev-parse", "--short", "HEAD"), git("status", "--porcelain", "--", "../mjx_biped")
-    except OSError:
-        return "unknown (no git)"
-    return (commit or "unknown") + (" + uncommitted changes in mjx_biped/" if dirty else "")
 
 
-def spread(rates: list[float]) -> str:
-    return f"±{50 * (max(rates) - min(rates)) / statistics.median(rates):.0f}%"
 
 
 def _figure(r: dict, fig: dict[int, dict[str, float]]) -> dict[str, float]:
@@ -418,20 +397,6 @@ def render(results: list[dict], command: str, plan: Plan, quick: bool) -> str:
     ])
 
 
-def write_section(path: str, section: str) -> None:
-    """Replaces the marked section of ``path`` (appends it, or creates the file, if missing)."""
-    try:
-        with open(path) as f:
-            text = f.read()
-    except FileNotFoundError:
-        text = "# Benchmarks\n"
-    if START in text and END in text:
-        head, rest = text.split(START, 1)
-        text = head + section + rest.split(END, 1)[1]
-    else:
-        text = text.rstrip("\n") + "\n\n" + section + "\n"
-    with open(path, "w") as f:
-        f.write(text)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -468,7 +433,7 @@ def main(argv: list[str] | None = None) -> int:
     section = render(results, command, plan, args.quick)
     print(section)
     if args.write:
-        write_section(args.write, section)
+        write_section(args.write, section, START, END)
         log(f"wrote the section into {args.write}")
     log(f"done in {time.perf_counter() - t:.0f} s")
     return 0

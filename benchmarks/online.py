@@ -1,0 +1,467 @@
+"""Online loop throughput: physics steps per second of the full controller loop against native MuJoCo.
+
+Measures physics steps per second (robots x control cycles per second) of the
+online loop of Algorithm 3 (``balance.make(controller).run``: the eight joint
+networks, simulated annealing while the error is above Δe, the ankle rule and
+one ``mjx.step`` per cycle), built from ``online.OnlineConfig`` the way the CLI
+builds it, at 1, 64 and 256 robots.  To find where the time goes, the same
+robots and the same chunk are also run as:
+
+- ``mjx``: bare MJX stepping in a vmapped ``lax.scan`` (``mjx.put_model(m,
+  impl="jax")``, the model as shipped: float32, Newton 4 iterations / 8 line
+  search), sharded over the devices in blocks of 64 as the loop is, with the
+  open-loop controls below;
+- ``loop, no SA``: the full loop with ``max_epochs = 0`` (networks, ankle rule,
+  verdicts and MJX; no annealing);
+- ``loop``: the full loop with SA as ``OnlineConfig()`` configures it;
+- ``mjx f64 1/4``: bare MJX in float64 with Newton 1 iteration / 4 line search
+  (DESIGN.md §4's faster setting), in its own x64 process.
+
+The baseline is native MuJoCo (C, float64) stepping the same model with the same
+number of robots on 2 threads (``mujoco.rollout.Rollout(nthread=2)``), open
+loop: the loop's set-point ramp without networks (every set-point moves toward
+the motion's next posture by at most Δc per step).  The machine is shared and
+noisy, so each worker times a native repeat right after each of its own repeats,
+and a row's ratio is against the native repeats interleaved with it.
+
+Every configuration runs in its own subprocess with a timeout (peak RSS is that
+process's ``ru_maxrss``; compile time is its first call).
+
+    python benchmarks/online.py                       # print the table
+    python benchmarks/online.py --write BENCHMARKS.md # also replace its section there
+    python benchmarks/online.py --quick               # smoke run (1 and 64 robots, short chunks)
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import datetime
+import json
+import math
+import os
+import platform
+import shlex
+import statistics
+import subprocess
+import sys
+import time
+from typing import NamedTuple
+
+from common import code_version, cpu_model, peak_rss_mib, spread, write_section
+
+CONFIG_KW = dict(tilt_deg=0.0, added_mass=0.0, delta_c=0.0005)  # clean robots only; Δc large enough to move
+ROBOTS = (1, 64, 256)
+QUICK_ROBOTS = (1, 64)
+NATIVE_THREADS = 2
+START, END = "<!-- online-bench:start -->", "<!-- online-bench:end -->"
+
+
+class Kind(NamedTuple):
+    name: str  # worker argument
+    label: str  # table label
+    x64: bool
+    min_robots: int = 1  # measured only from min_robots to max_robots robots (to keep the whole run short)
+    max_robots: int = 1 << 30
+
+
+KINDS = (Kind("mjx", "bare MJX (f32, Newton 4/8)", False),
+         Kind("loop-nosa", "loop, no SA (max_epochs = 0)", False),
+         Kind("loop", "loop, SA as configured", False),
+         Kind("mjx-fast", "bare MJX (f64, Newton 1/4)", True, min_robots=64, max_robots=64))
+KIND = {k.name: k for k in KINDS}
+
+
+class Plan(NamedTuple):
+    """``cycles`` per compiled call; ``repeats`` repeats of at least ``repeat_s`` seconds each."""
+
+    cycles: int
+    repeats: int
+    repeat_s: float
+    timeout_s: float  # per worker
+
+
+FULL, QUICK = Plan(cycles=25, repeats=3, repeat_s=1.0, timeout_s=600), Plan(25, 2, 0.2, 300)
+
+
+def log(msg: str) -> None:
+    print(f"[online-bench] {msg}", file=sys.stderr, flush=True)
+
+
+
+
+# --- Open-loop controls and native MuJoCo -------------------------------------------------------
+
+def ramp_controls(m, config, n: int):
+    """``[n, nu]`` the loop's set-point ramp without networks: toward each posture of the motion by ≤ Δc."""
+    import numpy as np
+
+    from mjx_biped import model, motion
+
+    b = model.index(m)
+    postures = motion.load(config.motion)[:, b.moving_dof].astype(np.float64)
+    command, target = np.zeros(len(b.actuator_ids)), 0
+    ctrl = np.zeros((n, m.nu))
+    for t in range(n):
+        goal = postures[target]
+        command = command + np.clip(goal - command, -config.delta_c, config.delta_c)
+        if np.max(np.abs(goal - command)) == 0.0:
+            target = min(target + 1, len(postures) - 1)
+        ctrl[t, b.actuator_ids] = command
+    return ctrl
+
+
+class Native:
+    """``robots`` copies of the model from ``qpos0`` stepped open loop by ``mujoco.rollout`` on 2 threads."""
+
+    def __init__(self, m, robots: int, ctrl):
+        import mujoco
+        import numpy as np
+        from mujoco import rollout
+
+        self.m, self.robots, self.nstep = m, robots, ctrl.shape[0]
+        d = mujoco.MjData(m)
+        mujoco.mj_forward(m, d)
+        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        state = np.zeros(mujoco.mj_stateSize(m, spec))
+        mujoco.mj_getState(m, d, state, spec)
+        self.initial = np.tile(state, (robots, 1))
+        self.ctrl = np.tile(ctrl[None], (robots, 1, 1))
+        self.datas = [mujoco.MjData(m) for _ in range(NATIVE_THREADS)]
+        self.pool = rollout.Rollout(nthread=NATIVE_THREADS)
+        self.qpos = slice(1, 1 + m.nq)  # FULLPHYSICS = time, qpos, qvel, act, ...
+
+    def run(self):
+        """One rollout of ``nstep`` steps; returns (steps/s, final qpos ``[R, nq]``)."""
+        t = time.perf_counter()
+        state, _ = self.pool.rollout(self.m, self.datas, self.initial, self.ctrl, nstep=self.nstep)
+        wall = time.perf_counter() - t
+        return self.robots * self.nstep / wall, state[:, -1, self.qpos]
+
+
+# --- One configuration, in its own process -----------------------------------------------------
+
+def bare_mjx(m, ctrl, robots: int, block: int):
+    """``fn(d0) -> d``: ``robots`` MJX copies stepped through ``ctrl`` in a vmapped scan, sharded as the loop."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from mujoco import mjx
+
+    from mjx_biped import sa
+
+    mx = mjx.put_model(m, impl="jax")
+    dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    ctrl = jnp.asarray(ctrl, dtype)
+    d0 = jax.jit(lambda: mjx.forward(mx, mjx.make_data(mx)))()
+    batch = jax.tree.map(lambda x: jnp.broadcast_to(x, (robots, *x.shape)), d0)
+
+    def run_block(d):
+        def body(d, c):
+            return jax.vmap(lambda di: mjx.step(mx, di.replace(ctrl=c)))(d), None
+
+        return jax.lax.scan(body, d, ctrl)[0]
+
+    def run_local(d):
+        n = d.qpos.shape[0]
+        blocks = n // block if n > block and n % block == 0 else 1
+        if blocks == 1:
+            return run_block(d)
+        out = jax.lax.map(run_block, jax.tree.map(lambda x: x.reshape(blocks, n // blocks, *x.shape[1:]), d))
+        return jax.tree.map(lambda x: x.reshape(n, *x.shape[2:]), out)
+
+    n_dev = sa.device_count_for(robots)
+    mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:n_dev]), ("robots",))
+    spec = jax.sharding.PartitionSpec("robots")
+    fn = jax.jit(jax.shard_map(run_local, mesh=mesh, in_specs=(spec,), out_specs=spec, check_vma=False))
+    batch = jax.device_put(batch, jax.sharding.NamedSharding(mesh, spec))
+    return fn, batch, n_dev
+
+
+def worker(kind: Kind, robots: int, plan: Plan) -> dict:
+    import jax
+
+    if kind.x64:
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+
+    from mjx_biped import balance, model, online, sa
+
+    rss_import = peak_rss_mib()
+    config = online.OnlineConfig(chains=robots, **CONFIG_KW)
+    m = model.load()
+    if kind.name == "mjx-fast":
+        m = copy.deepcopy(m)  # model.load() is cached: never mutate it
+        m.opt.iterations, m.opt.ls_iterations = 1, 4
+    ctrl = ramp_controls(m, config, plan.cycles)
+    native = Native(model.load(), robots, ctrl)
+    native.run()  # warm the pool
+
+    t = time.perf_counter()
+    extra = {}
+    if kind.name.startswith("mjx"):
+        fn, start, n_dev = bare_mjx(m, ctrl, robots, config.controller.robot_block)
+        jax.block_until_ready(start)
+        call = lambda s: fn(start)  # every call steps the same robots from qpos0 with the same controls
+        state = start
+    else:
+        on = balance.make(config.controller)
+        settings = config.settings()
+        if kind.name == "loop-nosa":
+            settings = settings._replace(max_epochs=jnp.zeros_like(settings.max_epochs))
+        state = jax.block_until_ready(online.init_robots(config, on, settings))
+        n_dev = sa.device_count_for(robots)
+        call = lambda s: on.run(s, settings, plan.cycles)[0]
+    setup_s = time.perf_counter() - t
+
+    def timed(s):
+        t = time.perf_counter()
+        s = jax.block_until_ready(call(s))
+        return s, time.perf_counter() - t
+
+    log(f"{kind.name} x {robots}: compiling ({plan.cycles} cycles per call)")
+    state, first_call_s = timed(state)
+    epochs0 = np.asarray(state.chain.epoch) if hasattr(state, "chain") else None
+    c = time.process_time()
+    state, call_s = timed(state)
+    calls = max(1, round(plan.repeat_s / call_s))
+    rates, native_rates = [], []
+    cpu, wall = 0.0, 0.0
+    if calls == 1:  # a slow configuration: the steady call is the first repeat
+        cpu, wall = time.process_time() - c, call_s
+        rates.append(plan.cycles * robots / call_s)
+        native_rates.append(native.run()[0])
+        log(f"{kind.name} x {robots}: repeat 1/{plan.repeats} (the steady call): {rates[-1]:,.0f} steps/s, "
+            f"native {native_rates[-1]:,.0f}")
+    elif epochs0 is not None:
+        epochs0 = np.asarray(state.chain.epoch)
+    for r in range(len(rates), plan.repeats):
+        t, c = time.perf_counter(), time.process_time()
+        for _ in range(calls):
+            state = call(state)
+        jax.block_until_ready(state)
+        w = time.perf_counter() - t
+        cpu += time.process_time() - c
+        wall += w
+        rates.append(calls * plan.cycles * robots / w)
+        native_rates.append(native.run()[0])
+        log(f"{kind.name} x {robots}: repeat {r + 1}/{plan.repeats}: {rates[-1]:,.0f} steps/s, "
+            f"native {native_rates[-1]:,.0f}")
+
+    if epochs0 is not None:  # the loop: SA epochs spent, robots still running
+        cycles = plan.repeats * calls * plan.cycles  # since epochs0
+        spent = (np.asarray(state.chain.epoch) - epochs0) / cycles
+        status = np.asarray(state.status)
+        extra = dict(epochs_mean=float(spent.mean()), epochs_max=float(spent.max()),
+                     running=int(np.sum(status == balance.RUNNING)),
+                     fell=int(np.sum(status == balance.FELL)),
+                     target=float(np.median(np.asarray(state.target))))
+    else:  # bare MJX: how far from native after the same controls
+        _, q_native = native.run()
+        q = np.asarray(state.qpos, np.float64)
+        extra = dict(root_z_diff_mm=1e3 * float(np.max(np.abs(q[:, 2] - q_native[:, 2]))),
+                     joint_diff_mrad=1e3 * float(np.max(np.abs(q[:, 7:] - q_native[:, 7:]))),
+                     root_z_drop_mm=1e3 * float(np.max(m.qpos0[2] - q_native[:, 2])))
+    return dict(kind=kind.name, robots=robots, devices=n_dev, cycles=plan.cycles, calls_per_repeat=calls,
+                setup_s=setup_s, first_call_s=first_call_s, call_s=call_s, rates=rates, native_rates=native_rates,
+                cores_used=cpu / wall, rss_import_mib=rss_import, rss_peak_mib=peak_rss_mib(), **extra)
+
+
+def run_worker(kind: Kind, robots: int, quick: bool, plan: Plan) -> dict:
+    """Measures in a fresh process (the library's device set-up); a row that times out or fails is reported so."""
+    cmd = [sys.executable, os.path.abspath(__file__), "--worker", kind.name, str(robots)] + (["--quick"] if quick else [])
+    try:
+        p = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, timeout=plan.timeout_s)
+    except subprocess.TimeoutExpired:
+        log(f"{kind.name} x {robots}: timed out after {plan.timeout_s:g} s")
+        return dict(kind=kind.name, robots=robots, error=f"timed out after {plan.timeout_s:g} s")
+    if p.returncode != 0:
+        log(f"{kind.name} x {robots}: failed (exit {p.returncode})")
+        return dict(kind=kind.name, robots=robots, error=f"failed (exit {p.returncode})")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+# --- Report --------------------------------------------------------------------------------------
+
+
+
+
+
+
+
+def ratio(r: dict) -> float:
+    return statistics.median(r["rates"]) / statistics.median(r["native_rates"])
+
+
+def note(r: dict) -> str:
+    if "epochs_mean" in r:
+        standing = f"{r['running']}/{r['robots']} running, {r['fell']} fell, median target {r['target'] + 1:.0f}"
+        if r["kind"] == "loop":
+            return (f"SA epochs per robot-cycle: mean {r['epochs_mean']:.2f}, busiest robot "
+                    f"{r['epochs_max']:.2f}; {standing}")
+        return standing
+    if "root_z_diff_mm" in r:
+        return (f"vs native after {r['cycles']} steps: root height {1e3 * r['root_z_diff_mm']:.2g} µm, "
+                f"joints {1e3 * r['joint_diff_mrad']:.2g} µrad")
+    return ""
+
+
+def where_time_goes(results: list[dict]) -> list[str]:
+    """µs per robot-step of each stage, from the differences between the rows at each robot count."""
+    lines = []
+    for robots in sorted({r["robots"] for r in results}):
+        rate = {r["kind"]: statistics.median(r["rates"]) for r in results if r["robots"] == robots and "rates" in r}
+        us = {k: 1e6 / v for k, v in rate.items()}
+        native = [x for r in results if r["robots"] == robots and "rates" in r for x in r["native_rates"]]
+        if not {"mjx", "loop-nosa", "loop"} <= set(us) or not native:
+            continue
+        total = us["loop"]
+        parts = [("MJX step", us["mjx"]), ("networks + ankle rule + verdicts", us["loop-nosa"] - us["mjx"]),
+                 ("SA", us["loop"] - us["loop-nosa"])]
+        text = ", ".join(f"{name} {v:.1f} ({100 * v / total:.0f}%)" for name, v in parts)
+        fast = f"; MJX f64 1/4 alone {us['mjx-fast']:.1f}" if "mjx-fast" in us else ""
+        lines.append(f"- {robots} robot{'s' if robots > 1 else ''}: loop {total:.1f} µs per robot-step (wall, all "
+                     f"cores) = {text}{fast}; native {1e6 / statistics.median(native):.1f}.")
+    return lines
+
+
+def render(results: list[dict], command: str, plan: Plan, quick: bool, load: tuple[str, str]) -> str:
+    rows = ["| robots | configuration | devices | steps/s (median) | spread | x native | native steps/s "
+            "| first call s | compile s | steady call s | cores used | peak RSS MiB | notes |",
+            "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+    for r in results:
+        label = KIND[r["kind"]].label
+        if "error" in r:
+            rows.append(f"| {r['robots']} | {label} | | {r['error']} | | | | | | | | | |")
+            continue
+        rows.append(f"| {r['robots']} | {label} | {r['devices']} | {statistics.median(r['rates']):,.0f} | "
+                    f"{spread(r['rates'])} | {ratio(r):.2f}x | {statistics.median(r['native_rates']):,.0f} | "
+                    f"{r['first_call_s']:.1f} | {r['first_call_s'] - r['call_s']:.1f} | {r['call_s']:.2f} | {r['cores_used']:.2f} | "
+                    f"{r['rss_peak_mib']:,.0f} | {note(r)} |")
+    loops = {r["robots"]: ratio(r) for r in results if r["kind"] == "loop" and "rates" in r}
+    best = max(loops.values()) if loops else math.nan
+    verdict = ("not measured" if math.isnan(best) else
+               ", ".join(f"{n}: {v:.2f}x" for n, v in sorted(loops.items()))
+               + (" — met" if best >= 0.9 else " — **NOT met**"))
+    ok = [r for r in results if "rates" in r]
+    cores = os.cpu_count()
+    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else cores
+    now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    import jax
+    import mujoco
+    import numpy as np
+
+    return "\n".join([
+        START,
+        "## Online loop throughput" + (" (quick smoke run, not a measurement)" if quick else ""),
+        "",
+        "Physics steps per second (robots x control cycles / wall time) of the online loop "
+        "(`balance.make(config.controller).run`: eight 44-20-1 networks, SA while the error is above Δe, "
+        "the ankle rule, one `mjx.step` per cycle) built from `OnlineConfig(chains=R, tilt_deg=0, added_mass=0, "
+        f"delta_c={CONFIG_KW['delta_c']:g})` (clean robots on the frontal motion; every other setting the "
+        "default), and the same robots and chunk as bare MJX, against native MuJoCo stepping the same model "
+        f"with the same number of robots on {NATIVE_THREADS} threads (`mujoco.rollout.Rollout`, open loop: "
+        "the set-point ramp of the motion without networks).",
+        "",
+        *rows,
+        "",
+        f"- target: the full loop >= 0.9x native: {verdict}",
+        "",
+        "Where the time goes (µs per robot-step, from the differences between the rows; the stages "
+        "run one after another inside each cycle):",
+        "",
+        *where_time_goes(results),
+        "",
+        f"- machine: {cpu_model()}, {cores} cores ({usable} usable), shared; load average "
+        f"before / after the run: {load[0]} / {load[1]}; jax {jax.__version__} ({jax.default_backend()}), "
+        f"numpy {np.__version__}, mujoco {mujoco.__version__}, mujoco-mjx {_version('mujoco-mjx')}, "
+        f"Python {platform.python_version()}",
+        f"- date: {now}; code: {code_version()}; command: `{command}`",
+        f"- method: one subprocess per row (timeout {plan.timeout_s:g} s each) with the library's device set-up "
+        "(`devices.use_cpu_cores()`: one single-threaded XLA CPU device per core; robots sharded over them "
+        "in blocks of 64, the bare-MJX rows the same way); "
+        f"{plan.cycles} cycles per compiled call; median of {plan.repeats} repeats of >= {plan.repeat_s:g} s; "
+        "each repeat is followed by a native repeat of the same robots x cycles in the same process, and "
+        "'x native' divides by the median of those (the native column); spread = half the min-max "
+        "range over the median. The loop rows carry their robots on from call to call (they move "
+        "through the motion; a robot that falls is frozen but costs the same under `vmap`); the bare "
+        "rows restart every call from `qpos0` with the same controls as native.",
+        "- first call s: the first `run` (compile + one call of the chunk); compile s: first call - steady "
+        "call; steady call s: one later call; "
+        "cores used: process CPU time / wall time over the repeats. Setup s (model transfer, `init`, its "
+        "compile): " + ", ".join(f"{KIND[r['kind']].name} x {r['robots']}: {r['setup_s']:.1f}" for r in ok) + ".",
+        f"- peak RSS: `ru_maxrss` of each subprocess; of it, {ok[0]['rss_import_mib']:,.0f} MiB is the "
+        "interpreter with jax, mujoco and mjx_biped imported." if ok else "- peak RSS: no row ran.",
+        "- MJX f64 1/4: `jax_enable_x64` in its own process and a copy of the model with "
+        "`opt.iterations = 1`, `opt.ls_iterations = 4` (native keeps the shipped 4/8); the notes give "
+        "its distance from native after the chunk, next to the f32 4/8 row's.",
+        END,
+    ])
+
+
+def _version(dist: str) -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return "?"
+
+
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="python benchmarks/online.py",
+        description="Online loop throughput (physics steps/s over all robots) of mjx_biped's controller loop at "
+                    f"{', '.join(map(str, ROBOTS))} robots, with bare MJX and the loop without SA for the "
+                    "breakdown, side by side with native MuJoCo on 2 threads. Prints a markdown table.")
+    p.add_argument("--write", metavar="FILE",
+                   help=f"replace the section between {START} and {END} in FILE (created if missing)")
+    p.add_argument("--quick", action="store_true",
+                   help=f"smoke run: {', '.join(map(str, QUICK_ROBOTS))} robots, {QUICK.cycles} cycles per call")
+    p.add_argument("--only", metavar="KINDS", help="comma-separated subset of " + ",".join(KIND))
+    p.add_argument("--robots", metavar="N,N", help="comma-separated robot counts (default: "
+                   + ",".join(map(str, ROBOTS)) + ")")
+    p.add_argument("--worker", nargs=2, metavar=("KIND", "ROBOTS"), help=argparse.SUPPRESS)
+    return p.parse_args(argv)
+
+
+def load_average() -> str:
+    try:
+        return " ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "?"
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    plan = QUICK if args.quick else FULL
+    if args.worker is not None:
+        from mjx_biped import devices
+
+        devices.use_cpu_cores()
+        print(json.dumps(worker(KIND[args.worker[0]], int(args.worker[1]), plan)))
+        return 0
+    kinds = [KIND[k] for k in args.only.split(",")] if args.only else list(KINDS)
+    command = shlex.join(["python", *(sys.argv if argv is None else ["benchmarks/online.py", *argv])])
+    t = time.perf_counter()
+    load_before = load_average()
+    results = []
+    counts = [int(n) for n in args.robots.split(",")] if args.robots else QUICK_ROBOTS if args.quick else ROBOTS
+    for robots in counts:
+        for kind in (k for k in kinds if k.min_robots <= robots <= k.max_robots):
+            log(f"{kind.name} x {robots}: starting a worker")
+            results.append(run_worker(kind, robots, args.quick, plan))
+    section = render(results, command, plan, args.quick, (load_before, load_average()))
+    print(section)
+    if args.write:
+        write_section(args.write, section, START, END)
+        log(f"wrote the section into {args.write}")
+    log(f"done in {time.perf_counter() - t:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
