@@ -54,6 +54,7 @@ CONFIG_KW = dict(tilt_deg=0.0, added_mass=0.0, delta_c=0.0005)  # clean robots o
 ROBOTS = (1, 64, 256)
 QUICK_ROBOTS = (1, 64)
 NATIVE_THREADS = 2
+NATIVE_REPEAT_S = 0.5  # each native repeat: rollouts of the chunk, back to back, for at least this long
 START, END = "<!-- online-bench:start -->", "<!-- online-bench:end -->"
 
 
@@ -131,12 +132,15 @@ class Native:
         self.pool = rollout.Rollout(nthread=NATIVE_THREADS)
         self.qpos = slice(1, 1 + m.nq)  # FULLPHYSICS = time, qpos, qvel, act, ...
 
-    def run(self):
-        """One rollout of ``nstep`` steps; returns (steps/s, final qpos ``[R, nq]``)."""
-        t = time.perf_counter()
-        state, _ = self.pool.rollout(self.m, self.datas, self.initial, self.ctrl, nstep=self.nstep)
-        wall = time.perf_counter() - t
-        return self.robots * self.nstep / wall, state[:, -1, self.qpos]
+    def run(self, repeat_s: float = 0.0):
+        """Rollouts of ``nstep`` steps for at least ``repeat_s`` s; returns (steps/s, final qpos ``[R, nq]``)."""
+        n, t = 0, time.perf_counter()
+        while True:
+            state, _ = self.pool.rollout(self.m, self.datas, self.initial, self.ctrl, nstep=self.nstep)
+            n += 1
+            wall = time.perf_counter() - t
+            if wall >= repeat_s:
+                return n * self.robots * self.nstep / wall, state[:, -1, self.qpos]
 
 
 # --- One configuration, in its own process -----------------------------------------------------
@@ -231,7 +235,7 @@ def worker(kind: Kind, robots: int, plan: Plan) -> dict:
     if calls == 1:  # a slow configuration: the steady call is the first repeat
         cpu, wall = time.process_time() - c, call_s
         rates.append(plan.cycles * robots / call_s)
-        native_rates.append(native.run()[0])
+        native_rates.append(native.run(NATIVE_REPEAT_S)[0])
         log(f"{kind.name} x {robots}: repeat 1/{plan.repeats} (the steady call): {rates[-1]:,.0f} steps/s, "
             f"native {native_rates[-1]:,.0f}")
     elif epochs0 is not None:
@@ -245,7 +249,7 @@ def worker(kind: Kind, robots: int, plan: Plan) -> dict:
         cpu += time.process_time() - c
         wall += w
         rates.append(calls * plan.cycles * robots / w)
-        native_rates.append(native.run()[0])
+        native_rates.append(native.run(NATIVE_REPEAT_S)[0])
         log(f"{kind.name} x {robots}: repeat {r + 1}/{plan.repeats}: {rates[-1]:,.0f} steps/s, "
             f"native {native_rates[-1]:,.0f}")
 
@@ -326,7 +330,7 @@ def where_time_goes(results: list[dict]) -> list[str]:
     return lines
 
 
-def render(results: list[dict], command: str, plan: Plan, quick: bool, load: tuple[str, str]) -> str:
+def render(results: list[dict], command: str, plan: Plan, quick: bool, load: tuple) -> str:
     rows = ["| robots | configuration | devices | steps/s (median) | spread | x native | native steps/s "
             "| first call s | compile s | steady call s | cores used | peak RSS MiB | notes |",
             "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
@@ -374,7 +378,8 @@ def render(results: list[dict], command: str, plan: Plan, quick: bool, load: tup
         *where_time_goes(results),
         "",
         f"- machine: {cpu_model()}, {cores} cores ({usable} usable), shared; load average "
-        f"before / after the run: {load[0]} / {load[1]}; jax {jax.__version__} ({jax.default_backend()}), "
+        f"(1, 5, 15 min) before / after the run: {load[0]} / {load[1]}, 1-min load at the workers' starts "
+        f"{load[2]:.1f}-{load[3]:.1f}; jax {jax.__version__} ({jax.default_backend()}), "
         f"numpy {np.__version__}, mujoco {mujoco.__version__}, mujoco-mjx {_version('mujoco-mjx')}, "
         f"Python {platform.python_version()}",
         f"- date: {now}; code: {code_version()}; command: `{command}`",
@@ -383,7 +388,8 @@ def render(results: list[dict], command: str, plan: Plan, quick: bool, load: tup
         "in blocks of 64, the bare-MJX rows the same way); "
         f"{plan.cycles} cycles per compiled call; median of {plan.repeats} repeats of >= {plan.repeat_s:g} s; "
         "each repeat is followed by a native repeat of the same robots x cycles in the same process, and "
-        "'x native' divides by the median of those (the native column); spread = half the min-max "
+        f"'x native' divides by the median of those (the native column; each native repeat runs the chunk's "
+        f"rollout back to back for >= {NATIVE_REPEAT_S:g} s); spread = half the min-max "
         "range over the median. The loop rows carry their robots on from call to call (they move "
         "through the motion; a robot that falls is frozen but costs the same under `vmap`); the bare "
         "rows restart every call from `qpos0` with the same controls as native.",
@@ -448,13 +454,14 @@ def main(argv: list[str] | None = None) -> int:
     command = shlex.join(["python", *(sys.argv if argv is None else ["benchmarks/online.py", *argv])])
     t = time.perf_counter()
     load_before = load_average()
-    results = []
+    results, loads = [], []
     counts = [int(n) for n in args.robots.split(",")] if args.robots else QUICK_ROBOTS if args.quick else ROBOTS
     for robots in counts:
         for kind in (k for k in kinds if k.min_robots <= robots <= k.max_robots):
-            log(f"{kind.name} x {robots}: starting a worker")
+            log(f"{kind.name} x {robots}: starting a worker (load average {load_average()})")
+            loads.append(os.getloadavg()[0])
             results.append(run_worker(kind, robots, args.quick, plan))
-    section = render(results, command, plan, args.quick, (load_before, load_average()))
+    section = render(results, command, plan, args.quick, (load_before, load_average(), min(loads), max(loads)))
     print(section)
     if args.write:
         write_section(args.write, section, START, END)
