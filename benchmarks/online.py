@@ -24,18 +24,23 @@ the motion's next posture by at most Δc per step).  The machine is shared and
 noisy, so each worker times a native repeat right after each of its own repeats,
 and a row's ratio is against the native repeats interleaved with it.
 
-Every configuration runs in its own subprocess with a timeout (peak RSS is that
-process's ``ru_maxrss``; compile time is its first call).
+Every configuration runs in its own subprocess with a timeout, and one that uses
+no CPU for a minute is killed as deadlocked (peak RSS is that process's
+``ru_maxrss``; compile time is its first call).  ``--only loop-nosa-buf1`` also
+measures the loop without SA and with an Algorithm 4 buffer of one pair (what
+the 1024-pair buffer costs); it is not part of the default run.
 
     python benchmarks/online.py                       # print the table
     python benchmarks/online.py --write BENCHMARKS.md # also replace its section there
-    python benchmarks/online.py --quick               # smoke run (1 and 64 robots, short chunks)
+    python benchmarks/online.py --quick               # smoke run (1 and 64 robots, short repeats)
+    python benchmarks/online.py --robots 64 --only loop-nosa-buf1   # one configuration
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import datetime
 import json
 import math
@@ -45,6 +50,7 @@ import shlex
 import statistics
 import subprocess
 import sys
+import threading
 import time
 from typing import NamedTuple
 
@@ -54,6 +60,7 @@ CONFIG_KW = dict(tilt_deg=0.0, added_mass=0.0, delta_c=0.0005)  # clean robots o
 ROBOTS = (1, 64, 256)
 QUICK_ROBOTS = (1, 64)
 NATIVE_THREADS = 2
+IDLE_S = 60  # a worker without CPU time for this long has deadlocked
 NATIVE_REPEAT_S = 0.5  # each native repeat: rollouts of the chunk, back to back, for at least this long
 START, END = "<!-- online-bench:start -->", "<!-- online-bench:end -->"
 
@@ -64,12 +71,14 @@ class Kind(NamedTuple):
     x64: bool
     min_robots: int = 1  # measured only from min_robots to max_robots robots (to keep the whole run short)
     max_robots: int = 1 << 30
+    default: bool = True  # False: only with --only
 
 
 KINDS = (Kind("mjx", "bare MJX (f32, Newton 4/8)", False),
          Kind("loop-nosa", "loop, no SA (max_epochs = 0)", False),
          Kind("loop", "loop, SA as configured", False),
-         Kind("mjx-fast", "bare MJX (f64, Newton 1/4)", True, min_robots=64, max_robots=64))
+         Kind("mjx-fast", "bare MJX (f64, Newton 1/4)", True, min_robots=64, max_robots=64),
+         Kind("loop-nosa-buf1", "loop, no SA, Algorithm 4 buffer of 1 pair", False, default=False))
 KIND = {k.name: k for k in KINDS}
 
 
@@ -210,9 +219,12 @@ def worker(kind: Kind, robots: int, plan: Plan) -> dict:
         call = lambda s: fn(start)  # every call steps the same robots from qpos0 with the same controls
         state = start
     else:
-        on = balance.make(config.controller)
+        controller = config.controller
+        if kind.name == "loop-nosa-buf1":  # what the per-robot buffer of 1024 pairs costs the loop
+            controller = dataclasses.replace(controller, buffer_size=1)
+        on = balance.make(controller)
         settings = config.settings()
-        if kind.name == "loop-nosa":
+        if kind.name.startswith("loop-nosa"):
             settings = settings._replace(max_epochs=jnp.zeros_like(settings.max_epochs))
         state = jax.block_until_ready(online.init_robots(config, on, settings))
         n_dev = sa.device_count_for(robots)
@@ -272,18 +284,45 @@ def worker(kind: Kind, robots: int, plan: Plan) -> dict:
                 cores_used=cpu / wall, rss_import_mib=rss_import, rss_peak_mib=peak_rss_mib(), **extra)
 
 
-def run_worker(kind: Kind, robots: int, quick: bool, plan: Plan) -> dict:
-    """Measures in a fresh process (the library's device set-up); a row that times out or fails is reported so."""
-    cmd = [sys.executable, os.path.abspath(__file__), "--worker", kind.name, str(robots)] + (["--quick"] if quick else [])
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of process ``pid`` so far (Linux ``/proc``; 0 where unreadable)."""
     try:
-        p = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, timeout=plan.timeout_s)
-    except subprocess.TimeoutExpired:
-        log(f"{kind.name} x {robots}: timed out after {plan.timeout_s:g} s")
-        return dict(kind=kind.name, robots=robots, error=f"timed out after {plan.timeout_s:g} s")
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
+def run_worker(kind: Kind, robots: int, quick: bool, plan: Plan) -> dict:
+    """Measures in a fresh process (the library's device set-up); a row that times out, hangs or fails says so.
+
+    A worker that uses no CPU for ``IDLE_S`` seconds is deadlocked (DESIGN.md §4: MJX on two XLA
+    host devices has deadlocked at large batches): it is killed and its row reports it.
+    """
+    cmd = [sys.executable, os.path.abspath(__file__), "--worker", kind.name, str(robots)] + (["--quick"] if quick else [])
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    out, started, last_cpu, last_busy = [], time.monotonic(), 0.0, time.monotonic()
+    reader = threading.Thread(target=lambda: out.append(p.stdout.read()), daemon=True)
+    reader.start()
+    while p.poll() is None:
+        time.sleep(1.0)
+        now, cpu = time.monotonic(), cpu_seconds(p.pid)
+        if cpu > last_cpu + 0.05:
+            last_cpu, last_busy = cpu, now
+        error = (f"timed out after {plan.timeout_s:g} s" if now - started > plan.timeout_s else
+                 f"deadlocked: killed after {now - last_busy:.0f} s without CPU time, {now - started:.0f} s in"
+                 if now - last_busy > IDLE_S else None)
+        if error:
+            p.kill()
+            p.wait()
+            log(f"{kind.name} x {robots}: {error}")
+            return dict(kind=kind.name, robots=robots, error=error)
+    reader.join()
     if p.returncode != 0:
         log(f"{kind.name} x {robots}: failed (exit {p.returncode})")
         return dict(kind=kind.name, robots=robots, error=f"failed (exit {p.returncode})")
-    return json.loads(p.stdout.strip().splitlines()[-1])
+    return json.loads(out[0].strip().splitlines()[-1])
 
 
 # --- Report --------------------------------------------------------------------------------------
@@ -383,7 +422,8 @@ def render(results: list[dict], command: str, plan: Plan, quick: bool, load: tup
         f"numpy {np.__version__}, mujoco {mujoco.__version__}, mujoco-mjx {_version('mujoco-mjx')}, "
         f"Python {platform.python_version()}",
         f"- date: {now}; code: {code_version()}; command: `{command}`",
-        f"- method: one subprocess per row (timeout {plan.timeout_s:g} s each) with the library's device set-up "
+        f"- method: one subprocess per row (timeout {plan.timeout_s:g} s each; killed as deadlocked after "
+        f"{IDLE_S} s without CPU time) with the library's device set-up "
         "(`devices.use_cpu_cores()`: one single-threaded XLA CPU device per core; robots sharded over them "
         "in blocks of 64, the bare-MJX rows the same way); "
         f"{plan.cycles} cycles per compiled call; median of {plan.repeats} repeats of >= {plan.repeat_s:g} s; "
@@ -426,8 +466,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--write", metavar="FILE",
                    help=f"replace the section between {START} and {END} in FILE (created if missing)")
     p.add_argument("--quick", action="store_true",
-                   help=f"smoke run: {', '.join(map(str, QUICK_ROBOTS))} robots, {QUICK.cycles} cycles per call")
-    p.add_argument("--only", metavar="KINDS", help="comma-separated subset of " + ",".join(KIND))
+                   help=f"smoke run: {', '.join(map(str, QUICK_ROBOTS))} robots, {QUICK.repeats} repeats of "
+                        f"{QUICK.repeat_s:g} s")
+    p.add_argument("--only", metavar="KINDS", help="comma-separated configurations to run, of " + ",".join(KIND)
+                   + " (default: all but loop-nosa-buf1)")
     p.add_argument("--robots", metavar="N,N", help="comma-separated robot counts (default: "
                    + ",".join(map(str, ROBOTS)) + ")")
     p.add_argument("--worker", nargs=2, metavar=("KIND", "ROBOTS"), help=argparse.SUPPRESS)
@@ -450,7 +492,7 @@ def main(argv: list[str] | None = None) -> int:
         devices.use_cpu_cores()
         print(json.dumps(worker(KIND[args.worker[0]], int(args.worker[1]), plan)))
         return 0
-    kinds = [KIND[k] for k in args.only.split(",")] if args.only else list(KINDS)
+    kinds = [KIND[k] for k in args.only.split(",")] if args.only else [k for k in KINDS if k.default]
     command = shlex.join(["python", *(sys.argv if argv is None else ["benchmarks/online.py", *argv])])
     t = time.perf_counter()
     load_before = load_average()
