@@ -379,10 +379,12 @@ def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
         learned = robot.learned | learned_now
         dc = settings.delta_c
         # Algorithm 4: the pair of every target learned.
+        running = robot.status == RUNNING
+        push = running & learned_now
         buf = robot.buffer
         slot = buf.count % controller.buffer_size
-        buf = Buffer(buf.x.at[slot].set(jnp.where(learned_now, task.x, buf.x[slot])),
-                     buf.y.at[slot].set(jnp.where(learned_now, out, buf.y[slot])), buf.count + learned_now)
+        buf = Buffer(buf.x.at[slot].set(jnp.where(push, task.x, buf.x[slot])),
+                     buf.y.at[slot].set(jnp.where(push, out, buf.y[slot])), buf.count + push)
         # Algorithm 5 moves the support ankles' offsets; every set-point ramps by at most Δc.
         balance = robot.balance + jnp.where(right_loaded, 0.0, ankle_rule(
             obs.sensors[:4], lean, settings.ankle_gain * dc, settings.ankle_deadband,
@@ -405,9 +407,11 @@ def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
             chain=chain, command=command, balance=balance, accepted=accepted, target=target,
             learned=learned & ~advance, error=jnp.where(learned_now, chain.energy, robot.error), cycle=cycle,
             status=status, finished=jnp.where(status != RUNNING, cycle, -1), outside=n_outside,
-            unsupported=n_unsupported, settled=settled, worst_excursion=worst, buffer=buf)
-        running = robot.status == RUNNING
-        return jax.tree.map(lambda a, b_: jnp.where(running, a, b_), new, robot)
+            unsupported=n_unsupported, settled=settled, worst_excursion=worst, buffer=None)
+        # Freeze a robot that no longer runs; the buffer is left out of the select (it is
+        # written in place above, only while running), which would copy it every cycle.
+        frozen = jax.tree.map(lambda a, b_: jnp.where(running, a, b_), new, robot._replace(buffer=None))
+        return frozen._replace(buffer=buf)
 
     def record(robot: Robot, settings: Settings) -> Record:
         mxr = overrides.apply(mx, settings.perturbation)
