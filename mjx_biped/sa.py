@@ -84,6 +84,9 @@ class ChainState(NamedTuple):
         held (epochs run, from 1); -1 while not converged; 0 if at init.
       accepted, worse, worse_accepted: cumulative counts of accepted proposals,
         proposals that raised the energy, and those of them accepted.
+      t_scale: optional factor on the schedule's T for this chain (its rung on
+        a replica-exchange ladder, ``mjx_biped.exchange``); None (the default)
+        runs every chain at the schedule's T.
     """
 
     params: jax.Array
@@ -97,6 +100,7 @@ class ChainState(NamedTuple):
     accepted: jax.Array
     worse: jax.Array
     worse_accepted: jax.Array
+    t_scale: jax.Array | None = None
 
 
 class EpochInfo(NamedTuple):
@@ -132,10 +136,16 @@ def full_evaluation(energy: Energy) -> Incremental:
 
 
 class Kernel(NamedTuple):
-    """The single-chain kernel: ``init(key, params0, settings)``, ``step(state, settings)``."""
+    """The single-chain kernel: ``init(key, params0, settings)``, ``step(state, settings)``.
+
+    ``probe(state, settings, key, n) -> [n]`` gives E_new − E of ``n`` proposals
+    drawn as an epoch draws them, from ``state.params``, none applied (used to
+    pick T0 by ``temperature_for_acceptance``).
+    """
 
     init: Callable[[jax.Array, jax.Array, Settings], ChainState]
     step: Callable[[ChainState, Settings], tuple[ChainState, EpochInfo]]
+    probe: Callable[[ChainState, Settings, jax.Array, int], jax.Array] | None = None
 
 
 def metropolis(u: jax.Array, delta: jax.Array, t: jax.Array) -> jax.Array:
@@ -177,10 +187,10 @@ def make_kernel(config: Config, energy: Energy, incremental: Incremental | None 
             accepted=zero, worse=zero, worse_accepted=zero,
         )
 
-    def draws(key, limits_v):
+    def draws(key, limits_v, k=config.k):
         """The epoch's random numbers, drawn at once: indices, steps ``[K, n]``, uniforms ``[K]``."""
         key_pick, key_step, key_accept = jax.random.split(key, 3)
-        n, k = config.proposal_size, config.k
+        n = config.proposal_size
         if n == 1:
             idx = jax.random.randint(key_pick, (k, 1), 0, config.n_params)
         else:
@@ -191,6 +201,8 @@ def make_kernel(config: Config, energy: Energy, incremental: Incremental | None 
 
     def step(state: ChainState, settings: Settings) -> tuple[ChainState, EpochInfo]:
         t = temperature(state.epoch, settings.schedule)
+        if state.t_scale is not None:
+            t = t * state.t_scale
 
         def proposal(carry, draw):
             params, e, cache, best_params, best_e = carry
@@ -219,11 +231,50 @@ def make_kernel(config: Config, energy: Energy, incremental: Incremental | None 
             temperature=t, epoch=epoch, key=state.key,
             converged_epoch=jnp.where(newly, epoch, state.converged_epoch),
             accepted=state.accepted + n_acc, worse=state.worse + n_worse,
-            worse_accepted=state.worse_accepted + n_worse_acc,
+            worse_accepted=state.worse_accepted + n_worse_acc, t_scale=state.t_scale,
         )
         return new_state, EpochInfo(t, e, best_e, n_acc, n_worse, n_worse_acc)
 
-    return Kernel(init, step)
+    def probe(state: ChainState, settings: Settings, key: jax.Array, n: int) -> jax.Array:
+        idx, steps, _ = draws(key, settings.limits_v, n)
+        e0, cache = incremental.prepare(state.params, settings.task)
+        e_new = jax.vmap(lambda i, d: incremental.propose(cache, state.params, i, d, settings.task)[0])(idx, steps)
+        return e_new - e0
+
+    return Kernel(init, step, probe)
+
+
+def temperature_for_acceptance(deltas, target) -> np.ndarray:
+    """T0 per setting such that a share ``target`` of the sampled worse proposals is accepted.
+
+    Solves ``mean over ΔE⁺ of exp(−ΔE⁺ / T) = target`` by bisection on log T,
+    over the positive ``deltas`` of each setting (pooled over its chains):
+    exact on the sample, unlike ``T = −mean(ΔE⁺) / ln(target)``, which by
+    Jensen's inequality accepts more than ``target``.
+
+    Args:
+      deltas: ``[S, ...]`` sampled E_new − E (host or device array).
+      target: the share in (0, 1), a scalar or ``[S]``.
+
+    Returns:
+      ``[S]`` float32 temperatures; 0 for a setting with no worse proposal.
+    """
+    deltas = np.asarray(deltas, np.float64).reshape(np.shape(deltas)[0], -1)
+    target = np.broadcast_to(np.asarray(target, np.float64), deltas.shape[:1])
+    if not np.all((target > 0) & (target < 1)):
+        raise ValueError(f"the target acceptance must be in (0, 1), got {target}")
+    out = np.zeros(len(deltas))
+    for s, (d, goal) in enumerate(zip(deltas, target)):
+        d = d[np.isfinite(d) & (d > 0)]
+        if not d.size:
+            continue
+        # mean exp(−d/T) rises from 0 to 1 with T; these bounds bracket any goal in (0, 1).
+        lo, hi = np.log(d.min()) - np.log(-np.log(goal)) - 1.0, np.log(d.max()) - np.log(-np.log(goal)) + 1.0
+        for _ in range(100):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if np.mean(np.exp(-d / np.exp(mid))) < goal else (lo, mid)
+        out[s] = np.exp(0.5 * (lo + hi))
+    return out.astype(np.float32)
 
 
 def acceptance_rate(num, den) -> np.ndarray:
@@ -244,11 +295,19 @@ class Runner(NamedTuple):
 
     ``init(keys [S, C], params0 [S, C, P], settings [S]) -> state [S, C]``;
     ``run(state, settings, n_epochs) -> (state, EpochInfo [n_epochs, S, C])``,
-    ``n_epochs`` static (one compilation per chunk length and device count).
+    ``n_epochs`` static (one compilation per chunk length and device count);
+    ``probe(state, settings, n) -> [S, C, n]``: E_new − E of ``n`` proposals per
+    chain from its current parameters, none applied (``Kernel.probe``), drawn
+    from fold_in(chain key, PROBE_TAG).
     """
 
     init: Callable[..., ChainState]
     run: Callable[..., tuple[ChainState, EpochInfo]]
+    probe: Callable[..., jax.Array] | None = None
+
+
+# fold_in tag of the probe key: uint32, above every epoch (int32); training's init uses 2**32 − 1.
+PROBE_TAG = 2 ** 32 - 2
 
 
 def _batched(fn):
@@ -312,4 +371,9 @@ def make_runner(kernel: Kernel, chain_block: int = 32) -> Runner:
         # Placing the inputs as the program expects them keeps one compilation per shape.
         return fn(jax.device_put(state, chains_sharded), jax.device_put(settings, replicated))
 
-    return Runner(init=jax.jit(_batched(kernel.init)), run=run)
+    @functools.partial(jax.jit, static_argnums=2)
+    def probe(state: ChainState, settings: Settings, n: int) -> jax.Array:
+        one = lambda st, se: kernel.probe(st, se, jax.random.fold_in(st.key, PROBE_TAG), n)
+        return jax.vmap(jax.vmap(one, in_axes=(0, None)), in_axes=(0, 0))(state, settings)
+
+    return Runner(init=jax.jit(_batched(kernel.init)), run=run, probe=None if kernel.probe is None else probe)

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_biped import offline, plots, sa
+from mjx_biped import exchange, offline, plots, sa
 from mjx_biped.checkpoint import Checkpoints, CheckpointError
 from mjx_biped.mlp import MLP
 from mjx_biped.schedule import make_schedule
@@ -58,6 +58,16 @@ class RunConfig:
       chunk_epochs: epochs per compiled chunk (progress and checkpoint granularity).
       checkpoint_every: epochs between checkpoints (saved at the end of the chunk
         that reaches each multiple, and at the end of the run).
+      t0_acceptance: if > 0, T0 is not ``t0`` but chosen so that this share of
+        worse proposals is accepted at the start (``sa.temperature_for_acceptance``
+        on ``t0_samples`` proposals per chain from the initial parameters, pooled
+        over the chains); a reheat without ``t_reheat`` restores it.
+      t0_samples: proposals sampled per chain to choose T0.
+      ladder_rungs: R; > 1 puts the chains on replica-exchange ladders of R
+        rungs (``mjx_biped.exchange``): chain c runs at T · ladder_top^(r/(R−1)),
+        r = c mod R.
+      ladder_top: the hottest rung's temperature over the coldest's.
+      exchange_every: N, epochs between swap rounds on the ladders (0: none).
     """
 
     chains: int = 64
@@ -79,20 +89,29 @@ class RunConfig:
     target_energy: float = 0.03
     chunk_epochs: int = 25
     checkpoint_every: int = 100
+    t0_acceptance: float = 0.0
+    t0_samples: int = 100
+    ladder_rungs: int = 1
+    ladder_top: float = 10.0
+    exchange_every: int = 0
 
     def validate(self) -> None:
         """Raises ``ConfigError`` with a one-line message naming the bad option."""
-        for name in ("chains", "epochs", "k", "temp_var", "chunk_epochs", "checkpoint_every"):
+        for name in ("chains", "epochs", "k", "temp_var", "chunk_epochs", "checkpoint_every", "t0_samples",
+                     "ladder_rungs"):
             if not 1 <= getattr(self, name) <= INT32_MAX:
                 raise ConfigError(f"{flag(name)} must be a positive integer (at most {INT32_MAX}), "
                                   f"got {getattr(self, name)}")
         if not 0 <= self.delta_epoch <= INT32_MAX:
             raise ConfigError(f"--delta-epoch must be in [0, {INT32_MAX}] (0 = never reheat), got {self.delta_epoch}")
+        if not 0 <= self.exchange_every <= INT32_MAX:
+            raise ConfigError(f"--exchange-every must be in [0, {INT32_MAX}] (0 = no swaps), got {self.exchange_every}")
         if not 0 <= self.seed < 2 ** 32:
             raise ConfigError(f"--seed must be in [0, 2**32), got {self.seed}")
         floats = {"t0": self.t0, "delta_t": self.delta_t, "alpha": self.alpha, "beta": self.beta,
                   "target_energy": self.target_energy, "limits_w": self.limits_w, "limits_v": self.limits_v,
-                  "t_reheat": 0.0 if self.t_reheat is None else self.t_reheat}
+                  "t_reheat": 0.0 if self.t_reheat is None else self.t_reheat,
+                  "t0_acceptance": self.t0_acceptance, "ladder_top": self.ladder_top}
         for name, value in floats.items():
             if not all(math.isfinite(v) for v in np.atleast_1d(value)):
                 raise ConfigError(f"{flag(name)} must be finite, got {value}")
@@ -108,6 +127,17 @@ class RunConfig:
                 raise ConfigError(f"{flag(name)} needs low < high, got [{lo}, {hi}]")
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ConfigError(f"--hidden needs at least one positive width, got {list(self.hidden)}")
+        if not 0.0 <= self.t0_acceptance < 1.0:
+            raise ConfigError(f"--auto-T0 (a share of worse proposals to accept) must be in (0, 1), "
+                              f"or 0 for off; got {self.t0_acceptance}")
+        if self.t0_acceptance > 0 and self.greedy:
+            raise ConfigError("--auto-T0 and --greedy exclude each other (greedy is T = 0)")
+        if self.chains % self.ladder_rungs:
+            raise ConfigError(f"--ladder-rungs {self.ladder_rungs} must divide --chains {self.chains}")
+        if self.ladder_top < 1.0:
+            raise ConfigError(f"--ladder-top (hottest over coldest rung temperature) must be >= 1, got {self.ladder_top}")
+        if self.exchange_every and self.ladder_rungs < 2:
+            raise ConfigError("--exchange-every needs a ladder: --ladder-rungs of 2 or more")
 
     @property
     def task(self) -> offline.Task:
@@ -118,10 +148,14 @@ class RunConfig:
         n = self.task.mlp.n_params
         return sa.Config(n_params=n, k=self.k, proposal_size=min(self.k, n) if self.block else 1)
 
-    def settings(self) -> sa.Settings:
-        """The traced hyperparameters, with a settings axis of 1."""
-        t0 = 0.0 if self.greedy else self.t0
-        t_reheat = 0.0 if self.greedy else self.t_reheat
+    def settings(self, t0: float | None = None) -> sa.Settings:
+        """The traced hyperparameters, with a settings axis of 1.
+
+        ``t0`` replaces ``self.t0`` (and the reheat temperature where that is
+        None): ``resolve_settings`` passes the automatic T0 this way.
+        """
+        t0 = 0.0 if self.greedy else (self.t0 if t0 is None else t0)
+        t_reheat = 0.0 if self.greedy else (t0 if self.t_reheat is None else self.t_reheat)
         s = sa.Settings(
             schedule=make_schedule(t0, self.delta_t, self.temp_var, self.delta_epoch, t_reheat),
             limits_v=jnp.asarray(self.limits_v, jnp.float32),
@@ -146,7 +180,8 @@ class RunConfig:
 
 INT32_MAX = int(np.iinfo(np.int32).max)
 # The CLI flag of each RunConfig field, where it is not --field-name.
-FLAGS = {"t0": "--T0", "t_reheat": "--reheat-T", "k": "-K"}
+FLAGS = {"t0": "--T0", "t_reheat": "--reheat-T", "k": "-K", "t0_acceptance": "--auto-T0",
+         "t0_samples": "--auto-T0-samples"}
 # fold_in tag of the parameter-init key: uint32, and no epoch (int32) reaches it.
 INIT_TAG = 2 ** 32 - 1
 
@@ -172,6 +207,8 @@ class Result(NamedTuple):
     last_info: sa.EpochInfo  # the last epoch's telemetry, leaves [C]
     seconds: float  # wall time of the epochs run by this call, compiles included
     epochs_run: int  # epochs run by this call
+    t0: float = math.nan  # the T0 run (chosen by --auto-T0 where set)
+    swaps: tuple[int, int] = (0, 0)  # replica-exchange swaps (proposed, accepted) in this call
 
 
 def make_engine(config: RunConfig) -> tuple[sa.Runner, Callable[..., offline.Report]]:
@@ -186,11 +223,46 @@ def make_engine(config: RunConfig) -> tuple[sa.Runner, Callable[..., offline.Rep
 
 
 def init_state(config: RunConfig, runner: sa.Runner, settings: sa.Settings) -> sa.ChainState:
+    """The state at epoch 0: parameters uniform in LimitsW, chains on their ladder rungs if any."""
     keys = sa.chain_keys(config.seed, 1, config.chains)
     mlp = config.task.mlp
     params0 = jax.vmap(jax.vmap(lambda k, w: mlp.init(jax.random.fold_in(k, INIT_TAG), w.limits_w),
                                 in_axes=(0, None)))(keys, settings.task)
-    return runner.init(keys, params0, settings)
+    state = runner.init(keys, params0, settings)
+    if config.ladder_rungs > 1:
+        state = state._replace(t_scale=jnp.asarray(exchange.ladder(config.chains, config.ladder_rungs,
+                                                                   config.ladder_top))[None])
+    return state
+
+
+def auto_t0(config: RunConfig, runner: sa.Runner, state: sa.ChainState, settings: sa.Settings) -> float:
+    """The T0 at which a share ``config.t0_acceptance`` of worse proposals from ``state`` is accepted.
+
+    ``config.t0_samples`` proposals per chain (``runner.probe``), pooled over
+    the chains; ``sa.temperature_for_acceptance`` solves for T on the sample.
+    """
+    deltas = runner.probe(state, settings, config.t0_samples)
+    return float(sa.temperature_for_acceptance(deltas, config.t0_acceptance)[0])
+
+
+def start(config: RunConfig, runner: sa.Runner) -> tuple[sa.Settings, sa.ChainState]:
+    """The run's settings (T0 resolved where ``t0_acceptance`` is set) and its state at epoch 0.
+
+    A pure function of ``config``: a resumed run calls it again and gets the
+    same T0 to the bit.
+    """
+    settings = config.settings()
+    state = init_state(config, runner, settings)
+    if config.t0_acceptance > 0:
+        settings = config.settings(t0=auto_t0(config, runner, state, settings))
+    return settings, state
+
+
+def make_exchange(config: RunConfig) -> Callable[..., tuple[sa.ChainState, jax.Array, jax.Array]] | None:
+    """The compiled swap round of ``config``'s ladders, or None without exchange."""
+    if not config.exchange_every:
+        return None
+    return jax.jit(lambda st, se: exchange.exchange_round(st, se, config.ladder_rungs, config.exchange_every))
 
 
 def abstract_state(config: RunConfig, runner: sa.Runner | None = None) -> sa.ChainState:
@@ -301,7 +373,8 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
     config.validate()
     run_dir = pathlib.Path(run_dir)
     runner, report_fn = make_engine(config)
-    settings = config.settings()
+    settings, state = start(config, runner)
+    swap = make_exchange(config)
     if resume:
         with Checkpoints(run_dir / "checkpoints", create=False) as ckpt:
             state = ckpt.restore(abstract_state(config, runner))
@@ -313,24 +386,29 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
         with open(run_dir / "metrics.csv", "w", newline="") as f:
             csv.writer(f).writerows(metrics)
     else:
-        state = init_state(config, runner, settings)
         prepare_run_dir(run_dir, config, overwrite)
 
-    start = _epoch_of(state)
+    first = _epoch_of(state)
     info = None
+    swaps = np.zeros(2, np.int64)
     t_start = time.perf_counter()
     with Checkpoints(run_dir / "checkpoints") as ckpt, tqdm(
-            total=config.epochs, initial=start, disable=not progress, unit="epoch",
+            total=config.epochs, initial=first, disable=not progress, unit="epoch",
             desc="anneal", dynamic_ncols=True) as bar:
         if not resume:
             ckpt.save(0, state)
-        epoch = start
+        epoch = first
         while epoch < config.epochs:
             n = min(config.chunk_epochs - epoch % config.chunk_epochs, config.epochs - epoch)
+            if swap is not None:  # chunks end at each swap round, so chunking cannot move one
+                n = min(n, config.exchange_every - epoch % config.exchange_every)
             state, info = runner.run(state, settings, n_epochs=n)
             info = jax.tree.map(np.asarray, info)  # host copy: no device op per statistic
             _append_metrics(run_dir / "metrics.csv", info, epoch)
             epoch += n
+            if swap is not None and epoch % config.exchange_every == 0:
+                state, attempted, accepted = swap(state, settings)
+                swaps += (int(np.sum(attempted)), int(np.sum(accepted)))
             if epoch // config.checkpoint_every > (epoch - n) // config.checkpoint_every or epoch == config.epochs:
                 ckpt.save(epoch, state)
             bar.update(n)
@@ -342,9 +420,10 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
     last = (sa.EpochInfo(*(x[-1, 0] for x in info)) if info is not None
             else sa.EpochInfo(*(np.zeros(config.chains) for _ in sa.EpochInfo._fields)))
     _write_summary(run_dir / "summary.csv", state, report, last)
+    t0 = float(np.asarray(settings.schedule.t0)[0])
     plots.training_curves(run_dir / "metrics.csv", run_dir / "curves.png",
-                          title=f"{config.chains} chains, {'greedy (T = 0)' if config.greedy else f'T0 = {config.t0:g}'}")
-    return Result(run_dir, config, state, report, last, seconds, config.epochs - start)
+                          title=f"{config.chains} chains, {'greedy (T = 0)' if config.greedy else f'T0 = {t0:.4g}'}")
+    return Result(run_dir, config, state, report, last, seconds, config.epochs - first, t0, tuple(map(int, swaps)))
 
 
 class Controllers(NamedTuple):
@@ -387,5 +466,5 @@ def load_controllers(run_dir: str | pathlib.Path, step: int | None = None) -> Co
     return Controllers(config.task.mlp, state.best_params, state.best_energy, _epoch_of(state), config)
 
 
-__all__ = ["RunConfig", "ConfigError", "CheckpointError", "Result", "train", "load_config",
+__all__ = ["RunConfig", "ConfigError", "CheckpointError", "Result", "train", "start", "load_config",
            "Controllers", "load_controllers"]
