@@ -86,6 +86,19 @@ def parser() -> argparse.ArgumentParser:
     h.add_argument("--beta", type=float, default=None, help=f"beta, weight of error_cm in Eq. 3 (default {d.beta})")
     h.add_argument("--hidden", type=_widths, default=None, help=f"hidden-layer widths, e.g. '20' or '32,32' (default {','.join(map(str, d.hidden))})")
     h.add_argument("--target-energy", type=float, default=None, help=f"convergence threshold: a chain has converged at the first epoch its best energy is <= this (default {d.target_energy})")
+    b = p.add_argument_group("beyond the paper")
+    b.add_argument("--auto-T0", dest="t0_acceptance", type=float, default=None, metavar="SHARE",
+                   help="choose T0 so that this share (e.g. 0.8) of worse proposals is accepted at the start, "
+                        "measured on proposals sampled from each chain's initial parameters (overrides --T0)")
+    b.add_argument("--auto-T0-samples", dest="t0_samples", type=int, default=None, metavar="N",
+                   help=f"proposals sampled per chain for --auto-T0 (default {d.t0_samples})")
+    b.add_argument("--ladder-rungs", type=int, default=None, metavar="R",
+                   help="replica exchange: chains form ladders of R temperatures, chain c at rung c mod R "
+                        f"(default {d.ladder_rungs}: no ladder)")
+    b.add_argument("--ladder-top", type=float, default=None, metavar="RATIO",
+                   help=f"hottest rung's temperature over the coldest's, geometric spacing (default {d.ladder_top:g})")
+    b.add_argument("--exchange-every", type=int, default=None, metavar="N",
+                   help="epochs between replica-exchange swap rounds of neighbouring rungs (default 0: no swaps)")
     return p
 
 
@@ -140,13 +153,17 @@ def summary_table(result: training.Result) -> str:
     evaluations = result.epochs_run * cfg.k
     lines += [
         "",
-        f"chains {cfg.chains}, epochs {int(s.epoch[0, 0])}, T0 {0 if cfg.greedy else cfg.t0:g}"
-        f"{' (greedy)' if cfg.greedy else ''}, DeltaT {cfg.delta_t}, TempVar {cfg.temp_var}, "
+        f"chains {cfg.chains}, epochs {int(s.epoch[0, 0])}, T0 {0 if cfg.greedy else result.t0:.4g}"
+        f"{' (greedy)' if cfg.greedy else ''}"
+        f"{f' (auto: {cfg.t0_acceptance:.0%} of sampled worse proposals accepted)' if cfg.t0_acceptance else ''}, DeltaT {cfg.delta_t}, TempVar {cfg.temp_var}, "
         f"DeltaEpoch {cfg.delta_epoch or 'never'}, K {cfg.k}, LimitsV {list(cfg.limits_v)}",
         f"all {task.n_postures} postures stable: {int(np.sum(r.stable_share >= 1.0))}/{cfg.chains} chains; "
         f"median stable share {np.median(r.stable_share):.0%}",
         f"converged (best energy <= {cfg.target_energy:g}): {n_conv}/{cfg.chains} chains, {conv_txt}",
         f"worse moves accepted: {mean(rate)} over the run, {mean(last_rate)} in the last epoch",
+        *([f"replica exchange: ladders of {cfg.ladder_rungs} rungs (T x 1 .. x {cfg.ladder_top:g}), swap rounds every "
+           f"{cfg.exchange_every} epochs: {result.swaps[1]:,} of {result.swaps[0]:,} proposed swaps accepted in this call"]
+          if cfg.exchange_every else []),
         f"this call: {n_props:,} proposals in {result.seconds:.1f} s "
         f"({n_props / max(result.seconds, 1e-9):,.0f} proposals/s, compile and checkpoints included)",
     ]

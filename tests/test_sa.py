@@ -177,3 +177,33 @@ def test_converged_epoch_marks_the_first_epoch_under_target(quad_runner):
         hits = np.nonzero(best[:, c] <= 3.0)[0]
         want = hits[0] + 1 if len(hits) else -1
         assert int(state.converged_epoch[0, c]) == want
+
+
+def test_temperature_for_acceptance_solves_on_the_sample():
+    d = np.random.default_rng(0).exponential(0.01, (2, 500)) - 0.003  # some better, most worse
+    t = sa.temperature_for_acceptance(d, np.array([0.8, 0.3]))
+    for s, goal in enumerate((0.8, 0.3)):
+        pos = d[s][d[s] > 0]
+        assert abs(np.mean(np.exp(-pos / t[s])) - goal) < 1e-5
+    assert t[0] > t[1] > 0
+    # The closed form -mean(dE+)/ln(target) accepts more than the target (Jensen); bisection does not.
+    pos = d[0][d[0] > 0]
+    assert np.mean(np.exp(-pos / (-pos.mean() / np.log(0.8)))) > 0.8 + 1e-3
+    np.testing.assert_array_equal(sa.temperature_for_acceptance(-np.ones((1, 5)), 0.5), [0.0])
+    with pytest.raises(ValueError):
+        sa.temperature_for_acceptance(d, 1.0)
+
+
+@pytest.mark.parametrize("target", [0.8, 0.4])
+def test_auto_t0_accepts_the_target_share_of_worse_moves_at_the_start(target):
+    """On the offline task, the first epoch at the automatic T0 accepts ``target`` of its worse moves (± 5 points)."""
+    from mjx_biped import training
+
+    cfg = training.RunConfig(chains=32, k=100, t0_acceptance=target)
+    runner, _ = training.make_engine(cfg)
+    settings, state = training.start(cfg, runner)
+    assert float(settings.schedule.t0[0]) == float(settings.schedule.t_reheat[0]) > 0
+    _, info = runner.run(state, settings, n_epochs=1)
+    worse = int(np.sum(info.worse))
+    rate = np.sum(info.worse_accepted) / worse
+    assert worse > 500 and abs(rate - target) < 0.05, (rate, worse)
