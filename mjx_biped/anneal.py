@@ -92,6 +92,9 @@ def parser() -> argparse.ArgumentParser:
                         "measured on proposals sampled from each chain's initial parameters (overrides --T0)")
     b.add_argument("--auto-T0-samples", dest="t0_samples", type=int, default=None, metavar="N",
                    help=f"proposals sampled per chain for --auto-T0 (default {d.t0_samples})")
+    b.add_argument("--auto-T0-pilots", dest="t0_pilots", type=int, default=None, metavar="N",
+                   help="pilot epochs that refine the sampled T0 by T <- T*ln(acceptance)/ln(SHARE), each from "
+                        f"the initial parameters with random numbers of its own (default {d.t0_pilots}; 0: the sample alone)")
     b.add_argument("--ladder-rungs", type=int, default=None, metavar="R",
                    help="replica exchange: chains form ladders of R temperatures, chain c at rung c mod R "
                         f"(default {d.ladder_rungs}: no ladder)")

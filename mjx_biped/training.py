@@ -63,6 +63,7 @@ class RunConfig:
         on ``t0_samples`` proposals per chain from the initial parameters, pooled
         over the chains); a reheat without ``t_reheat`` restores it.
       t0_samples: proposals sampled per chain to choose T0.
+      t0_pilots: pilot epochs that refine the sampled T0 (``auto_t0``).
       ladder_rungs: R; > 1 puts the chains on replica-exchange ladders of R
         rungs (``mjx_biped.exchange``): chain c runs at T · ladder_top^(r/(R−1)),
         r = c mod R.
@@ -91,6 +92,7 @@ class RunConfig:
     checkpoint_every: int = 100
     t0_acceptance: float = 0.0
     t0_samples: int = 100
+    t0_pilots: int = 4
     ladder_rungs: int = 1
     ladder_top: float = 10.0
     exchange_every: int = 0
@@ -104,6 +106,8 @@ class RunConfig:
                                   f"got {getattr(self, name)}")
         if not 0 <= self.delta_epoch <= INT32_MAX:
             raise ConfigError(f"--delta-epoch must be in [0, {INT32_MAX}] (0 = never reheat), got {self.delta_epoch}")
+        if not 0 <= self.t0_pilots <= 100:
+            raise ConfigError(f"--auto-T0-pilots must be in [0, 100], got {self.t0_pilots}")
         if not 0 <= self.exchange_every <= INT32_MAX:
             raise ConfigError(f"--exchange-every must be in [0, {INT32_MAX}] (0 = no swaps), got {self.exchange_every}")
         if not 0 <= self.seed < 2 ** 32:
@@ -181,9 +185,12 @@ class RunConfig:
 INT32_MAX = int(np.iinfo(np.int32).max)
 # The CLI flag of each RunConfig field, where it is not --field-name.
 FLAGS = {"t0": "--T0", "t_reheat": "--reheat-T", "k": "-K", "t0_acceptance": "--auto-T0",
-         "t0_samples": "--auto-T0-samples"}
+         "t0_samples": "--auto-T0-samples", "t0_pilots": "--auto-T0-pilots"}
 # fold_in tag of the parameter-init key: uint32, and no epoch (int32) reaches it.
 INIT_TAG = 2 ** 32 - 1
+# fold_in tags of the auto-T0 pilots' keys count down from here (below sa.PROBE_TAG and exchange.EXCHANGE_TAG).
+PILOT_TAG = 2 ** 32 - 16
+MAX_PILOT_STEP = math.log(1000.0)  # the most one pilot may change log T0
 
 
 def flag(name: str) -> str:
@@ -236,13 +243,37 @@ def init_state(config: RunConfig, runner: sa.Runner, settings: sa.Settings) -> s
 
 
 def auto_t0(config: RunConfig, runner: sa.Runner, state: sa.ChainState, settings: sa.Settings) -> float:
-    """The T0 at which a share ``config.t0_acceptance`` of worse proposals from ``state`` is accepted.
+    """The T0 at which a share χ0 = ``config.t0_acceptance`` of worse proposals is accepted at the start.
 
-    ``config.t0_samples`` proposals per chain (``runner.probe``), pooled over
-    the chains; ``sa.temperature_for_acceptance`` solves for T on the sample.
+    First ``sa.temperature_for_acceptance`` solves ``mean exp(−ΔE⁺/T) = χ0`` on
+    ``config.t0_samples`` proposals per chain from ``state`` (``runner.probe``),
+    pooled over the chains.  A walk accepts fewer worse moves than that
+    static sample predicts (it moves to where worse moves are steeper), so
+    ``config.t0_pilots`` pilot epochs then refine T: each runs one epoch from
+    ``state`` at T with random numbers of its own (the chain keys folded with
+    a pilot tag, so the run's own draws are untouched), measures the pooled
+    worse-move acceptance χ, and moves T: ``T ← T · ln χ / ln χ0`` (exact where
+    χ = exp(−c/T)) after the first, a secant step on logit χ against log T
+    after later ones (clipped to a factor 1000).  Every chain runs the pilot at T itself (no ladder factor).
     """
     deltas = runner.probe(state, settings, config.t0_samples)
-    return float(sa.temperature_for_acceptance(deltas, config.t0_acceptance)[0])
+    goal = config.t0_acceptance
+    t = float(sa.temperature_for_acceptance(deltas, goal)[0])
+    logit = lambda p: math.log(p / (1 - p))
+    seen = []  # (log T, logit χ) of each pilot
+    for i in range(config.t0_pilots):
+        if t <= 0:
+            break
+        keys = jax.vmap(jax.vmap(lambda k: jax.random.fold_in(k, PILOT_TAG - i)))(state.key)
+        _, info = runner.run(state._replace(key=keys, t_scale=None), config.settings(t0=t), n_epochs=1)
+        worse = max(int(np.sum(info.worse)), 1)
+        chi = min(max(float(np.sum(info.worse_accepted)) / worse, 0.5 / worse), 1 - 0.5 / worse)
+        seen.append((math.log(t), logit(chi)))
+        slope = (seen[-1][1] - seen[-2][1]) / (seen[-1][0] - seen[-2][0]) if len(seen) > 1 and seen[-1][0] != seen[-2][0] else 0.0
+        # A secant step on logit χ against log T once two pilots slope upwards, else T·ln χ/ln χ0.
+        step = (logit(goal) - seen[-1][1]) / slope if slope > 0 else math.log(math.log(chi) / math.log(goal))
+        t *= math.exp(min(max(step, -MAX_PILOT_STEP), MAX_PILOT_STEP))
+    return t
 
 
 def start(config: RunConfig, runner: sa.Runner) -> tuple[sa.Settings, sa.ChainState]:

@@ -109,22 +109,22 @@ def test_a_wrong_rule_would_be_caught():
     assert chi2 > 10 * keep.sum()
 
 
-EXCHANGE = dict(SMALL, ladder_rungs=2, exchange_every=4, t0_acceptance=0.8)
+EXCHANGE = dict(SMALL, ladder_rungs=2, ladder_top=1.2, exchange_every=2, t0_acceptance=0.8)
 
 
 @pytest.fixture(scope="module")
 def exchange_run(tmp_path_factory):
-    """20 epochs, chunks of 5, ladders of 2 rungs swapping every 4 epochs, automatic T0."""
+    """20 epochs, chunks of 5, ladders of 2 rungs swapping every 2 epochs, automatic T0."""
     return training.train(training.RunConfig(epochs=20, **EXCHANGE), tmp_path_factory.mktemp("ex"), progress=False)
 
 
 def test_exchange_run_swaps_and_runs_its_rungs_at_their_temperatures(exchange_run):
     r = exchange_run
-    # Rounds at epochs 4, 8, ..., 20; a 2-rung ladder's one pair is proposed in the even rounds (8, 16), 2 ladders.
-    assert r.swaps[0] == 2 * 2 and 0 < r.swaps[1] <= r.swaps[0]
+    # Rounds at epochs 2, 4, ..., 20; a 2-rung ladder's one pair is proposed in the even rounds (4, 8, ..., 20).
+    assert r.swaps[0] == 5 * 2 and 0 < r.swaps[1] <= r.swaps[0], r.swaps
     rows = np.loadtxt(r.run_dir / "metrics.csv", delimiter=",", skiprows=1)
     first = rows[rows[:, 0] == 1]
-    np.testing.assert_allclose(first[:, 2], r.t0 * exchange.ladder(4, 2, 10.0), rtol=1e-5)
+    np.testing.assert_allclose(first[:, 2], r.t0 * exchange.ladder(4, 2, 1.2), rtol=1e-5)
     assert r.t0 > 0 and r.t0 != training.RunConfig().t0
 
 

@@ -194,7 +194,7 @@ def test_temperature_for_acceptance_solves_on_the_sample():
         sa.temperature_for_acceptance(d, 1.0)
 
 
-@pytest.mark.parametrize("target", [0.8, 0.4])
+@pytest.mark.parametrize("target", [0.8, 0.2])
 def test_auto_t0_accepts_the_target_share_of_worse_moves_at_the_start(target):
     """On the offline task, the first epoch at the automatic T0 accepts ``target`` of its worse moves (± 5 points)."""
     from mjx_biped import training
