@@ -418,16 +418,16 @@ def render(results: list[dict], command: str, plan: Plan, quick: bool) -> str:
     ])
 
 
-def write_section(path: str, section: str) -> None:
-    """Replaces the marked section of ``path`` (appends it, or creates the file, if missing)."""
+def write_section(path: str, section: str, start: str = START, end: str = END) -> None:
+    """Replaces the section of ``path`` between ``start`` and ``end`` (appends it, or creates the file, if missing)."""
     try:
         with open(path) as f:
             text = f.read()
     except FileNotFoundError:
         text = "# Benchmarks\n"
-    if START in text and END in text:
-        head, rest = text.split(START, 1)
-        text = head + section + rest.split(END, 1)[1]
+    if start in text and end in text:
+        head, rest = text.split(start, 1)
+        text = head + section + rest.split(end, 1)[1]
     else:
         text = text.rstrip("\n") + "\n\n" + section + "\n"
     with open(path, "w") as f:
