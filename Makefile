@@ -3,6 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+EVOSAX_STAMP := $(VENV)/.installed-evosax
 
 .PHONY: run test bench viewer clean
 
@@ -20,9 +21,14 @@ run: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
-## bench: side-by-side benchmarks; writes the table into BENCHMARKS.md
-bench: $(STAMP)
+$(EVOSAX_STAMP): $(STAMP)
+	$(PY) -m pip install --quiet -e '.[dev,evosax]'
+	touch $(EVOSAX_STAMP)
+
+## bench: side-by-side benchmarks (with the optional evosax baselines); writes the tables into BENCHMARKS.md
+bench: $(EVOSAX_STAMP)
 	$(PY) benchmarks/offline.py --write BENCHMARKS.md
+	$(PY) benchmarks/baselines.py --write BENCHMARKS.md
 
 ## viewer: open the model in MuJoCo's viewer (needs a display)
 viewer: $(STAMP)

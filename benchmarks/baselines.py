@@ -49,13 +49,17 @@ class Plan(NamedTuple):
     budget: int  # energy evaluations per chain
     chains: int
     cma_chains: int
+    cma_budget: int  # CMA-ES: ~1 s per generation here (an 840x840 eigendecomposition)
     repeats: int
     repeat_s: float
     marks: tuple[int, ...]  # evaluation counts the table reports
 
 
-FULL = Plan(budget=20_000, chains=8, cma_chains=2, repeats=5, repeat_s=1.0, marks=(1_000, 5_000, 20_000))
-QUICK = Plan(budget=2_000, chains=2, cma_chains=2, repeats=2, repeat_s=0.2, marks=(500, 2_000))
+FULL = Plan(budget=20_000, chains=8, cma_chains=2, cma_budget=1_200, repeats=5, repeat_s=1.0,
+            marks=(1_000, 5_000, 20_000))
+QUICK = Plan(budget=2_000, chains=2, cma_chains=1, cma_budget=96, repeats=2, repeat_s=0.2, marks=(500, 2_000))
+# Evaluations per chain in one compiled call (the engine's: 20 epochs of K = 100).
+CALL_EVALUATIONS = 2_000
 
 
 class Method(NamedTuple):
@@ -64,6 +68,8 @@ class Method(NamedTuple):
     hyper: Any
     chains: int
     max_devices: int | None = None
+    budget: int | None = None  # None: the plan's
+    max_call_steps: int | None = None  # a cap on steps per compiled call (slow steps)
 
 
 def log(msg: str) -> None:
@@ -97,8 +103,9 @@ def methods(plan: Plan, energy, cfg, kernel, w, t0_auto: float) -> tuple[list[Me
     out.append(Method("evosax SimulatedAnnealing, matched (pop 16, std 0.01, our T0 and cooling)", matched,
                       baselines.EvosaxHyper(hyper, w), plan.chains))
     cma, defaults = baselines.evosax_algorithm("CMA_ES", energy, n, 24)
-    out.append(Method("evosax CMA_ES (pop 24, std_init 1; one device)", cma, baselines.EvosaxHyper(defaults, w),
-                      plan.cma_chains, max_devices=1))
+    out.append(Method(f"evosax CMA_ES (pop 24, std_init 1; one device; budget {plan.cma_budget:,})", cma,
+                      baselines.EvosaxHyper(defaults, w), plan.cma_chains, max_devices=1, budget=plan.cma_budget,
+                      max_call_steps=5))
     return out, None
 
 
@@ -137,20 +144,22 @@ def measure(plan: Plan) -> tuple[list[Measured], dict]:
     ref = todo[0]
     ref_runner = baselines.make_runner(ref.opt)
     ref_state = ref_runner.init(keys, params0, ref.hyper)
-    ref_steps = 20
+    ref_steps = CALL_EVALUATIONS // ref.opt.evaluations
     ref_state, _ = timed_call(ref_runner, ref_state, ref.hyper, ref_steps)  # compiles
     ref_state, ref_s = timed_call(ref_runner, ref_state, ref.hyper, ref_steps)
     ref_calls = max(1, round(plan.repeat_s / ref_s))
 
     results = []
     for m in todo:
-        log(f"{m.label}: {plan.budget:,} evaluations x {m.chains} chains")
+        budget = m.budget or plan.budget
+        log(f"{m.label}: {budget:,} evaluations x {m.chains} chains")
         r = baselines.make_runner(m.opt, m.max_devices)
-        n_steps = math.ceil(plan.budget / m.opt.evaluations)
-        per_call = max(1, n_steps // 10)
-        trace = baselines.run_budget(m.opt, m.hyper, keys[:m.chains], params0[:m.chains], plan.budget,
+        n_steps = math.ceil(budget / m.opt.evaluations)
+        per_call = max(1, min(n_steps, CALL_EVALUATIONS // m.opt.evaluations, m.max_call_steps or n_steps))
+        trace = baselines.run_budget(m.opt, m.hyper, keys[:m.chains], params0[:m.chains], budget,
                                      steps_per_call=per_call, runner=r)
-        best = {mark: [float(x) for x in baselines.best_at(trace, mark)] for mark in plan.marks}
+        best = {mark: [float(x) for x in baselines.best_at(trace, mark)] if mark <= budget else None
+                for mark in plan.marks}
         st = r.init(keys[:m.chains], params0[:m.chains], m.hyper)
         st, call_s = timed_call(r, st, m.hyper, per_call)  # compiled already by the budget run
         calls = max(1, round(plan.repeat_s / call_s))
@@ -169,12 +178,14 @@ def measure(plan: Plan) -> tuple[list[Measured], dict]:
         n_dev = sa.device_count_for(m.chains, jax.local_devices()[:m.max_devices])
         results.append(Measured(m.label, m.chains, n_dev, m.opt.evaluations, best, trace.seconds[0], rates,
                                 engine_rates))
-        log(f"{m.label}: median best {statistics.median(best[plan.marks[-1]]):.4f}, "
+        log(f"{m.label}: median best {float(np.median(trace.best_energy[-1])):.4f}, "
             f"{statistics.median(rates):,.0f} evaluations/s")
     return results, dict(missing=missing, grad_ok=grad_ok, t0_auto=t0_auto)
 
 
-def iqr(x: list[float]) -> str:
+def iqr(x: list[float] | None) -> str:
+    if x is None:
+        return "not run"
     lo, hi = np.percentile(x, [25, 75])
     return f"{statistics.median(x):.4f} [{lo:.4f}, {hi:.4f}]"
 
@@ -211,17 +222,18 @@ def render(results: list[Measured], extra: dict, plan: Plan, command: str, quick
         f"- x our engine: each method's evaluations/s over the median of our engine's (paper settings, "
         f"{plan.chains} chains, same harness) repeats interleaved with its own; our engine's own median over all "
         f"its repeats: {statistics.median(engine_all):,.0f} evaluations/s.",
-        "- evosax CMA_ES runs on one device: on 2 virtual CPU devices its program (an 840x840 eigendecomposition "
-        "per generation inside `lax.scan`) hung; on one it runs. Its cost per generation is that eigendecomposition.",
+        f"- evosax CMA_ES runs on one device, {plan.cma_chains} chain(s), a budget of {plan.cma_budget:,} evaluations: "
+        "each generation eigendecomposes the 840x840 covariance (~1 s per generation on this CPU once it is "
+        "dense), so the full budget would take hours; and on 2 virtual CPU devices its program hung, on one it runs.",
         "- the auto-T0 row uses `RunConfig(t0_acceptance=0.8)` (`training.start`); the matched evosax SA starts "
         "its k*T at that T0 and cools by 0.85 every 500 evaluations, like our schedule per evaluation.",
         f"- machine: {cpu_model()}; jax {jax.__version__} ({jax.default_backend()}), "
         f"numpy {np.__version__}, Python {platform.python_version()}",
         f"- date: {now}; code: {code_version()}; command: `{command}`",
         f"- method: one process, `devices.use_cpu_cores()`; energy columns from one run of the budget per method "
-        f"(calls of a tenth of it); evaluations/s: median of {plan.repeats} repeats of ~{plan.repeat_s:g} s after "
+        f"(compiled calls of {CALL_EVALUATIONS:,} evaluations per chain, fewer for CMA_ES); evaluations/s: median of {plan.repeats} repeats of ~{plan.repeat_s:g} s after "
         "it; spread = half the min-max range over the median; first call s = the budget run's first call "
-        "(compile + a tenth of the budget).",
+        "(compile + one call).",
         END,
     ])
 
