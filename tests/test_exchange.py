@@ -55,6 +55,15 @@ def toy_state(n_ladders: int, rungs: int, scale: np.ndarray, every: int, seed: i
     return state._replace(t_scale=jnp.asarray(t)[None], epoch=jnp.full((1, n), every, jnp.int32)), settings, p
 
 
+def chi_square(x: np.ndarray, p: np.ndarray) -> tuple[float, int]:
+    """Pearson's statistic of the joint states ``x [n, 3]`` against the product of the rungs' ``p [3, 4]``, and its dof."""
+    exact = np.array([p[0, a] * p[1, b] * p[2, c] for a, b, c in itertools.product(range(4), repeat=3)])
+    counts = np.bincount(x[:, 0] * 16 + x[:, 1] * 4 + x[:, 2], minlength=64)
+    expected = exact * len(x)
+    keep = expected > 5
+    return float(np.sum((counts[keep] - expected[keep]) ** 2 / expected[keep])), int(keep.sum() - 1)
+
+
 def test_swap_rounds_keep_the_exact_stationary_distribution():
     """Rungs drawn from their Boltzmann distributions stay so after swap rounds of both parities.
 
@@ -84,12 +93,7 @@ def test_swap_rounds_keep_the_exact_stationary_distribution():
     state, attempted, _ = rounds(state._replace(epoch=state.epoch * 2))
     assert np.array_equal(np.asarray(attempted)[0, 0], [True, False])
     x2 = np.asarray(state.params)[0, :, 0].reshape(n_ladders, rungs).astype(int)
-    exact = np.array([p[0, a] * p[1, b] * p[2, c] for a, b, c in itertools.product(range(4), repeat=3)])
-    counts = np.bincount(x2[:, 0] * 16 + x2[:, 1] * 4 + x2[:, 2], minlength=64)
-    expected = exact * n_ladders
-    keep = expected > 5
-    chi2 = np.sum((counts[keep] - expected[keep]) ** 2 / expected[keep])
-    dof = keep.sum() - 1
+    chi2, dof = chi_square(x2, p)
     assert chi2 < dof + 5 * np.sqrt(2 * dof), (chi2, dof)
     # Energy follows the state, and the best-so-far never lost a lower energy.
     np.testing.assert_array_equal(np.asarray(state.energy)[0], LEVELS[x2.reshape(-1)])
@@ -101,12 +105,11 @@ def test_a_wrong_rule_would_be_caught():
     rungs, n_ladders = 3, 20_000
     scale = np.array([0.2, 0.6, 2.0], np.float32)
     state, _, p = toy_state(n_ladders, rungs, scale, 5)
-    x = np.asarray(state.params)[0, :, 0].reshape(n_ladders, rungs).astype(int)[:, [1, 0, 2]]
-    exact = np.array([p[0, a] * p[1, b] * p[2, c] for a, b, c in itertools.product(range(4), repeat=3)])
-    counts = np.bincount(x[:, 0] * 16 + x[:, 1] * 4 + x[:, 2], minlength=64)
-    keep = exact * n_ladders > 5
-    chi2 = np.sum((counts[keep] - exact[keep] * n_ladders) ** 2 / (exact[keep] * n_ladders))
-    assert chi2 > 10 * keep.sum()
+    x = np.asarray(state.params)[0, :, 0].reshape(n_ladders, rungs).astype(int)
+    chi2, dof = chi_square(x, p)
+    assert chi2 < dof + 5 * np.sqrt(2 * dof)  # exact samples pass ...
+    chi2, dof = chi_square(x[:, [1, 0, 2]], p)
+    assert chi2 > 10 * dof  # ... and always swapping rungs 0 and 1 fails
 
 
 EXCHANGE = dict(SMALL, ladder_rungs=2, ladder_top=1.2, exchange_every=2, t0_acceptance=0.8)

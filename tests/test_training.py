@@ -77,19 +77,32 @@ def test_first_chains_of_a_larger_run_equal_a_smaller_run(full_run, tmp_path):
     states_equal(jax.tree.map(lambda x: x[:, :4], large.state), full_run.state)
 
 
-def test_one_device_gives_the_same_run_as_all_devices(full_run, tmp_path):
-    """The chain axis is sharded over the local devices; a 1-device run is bit-identical."""
-    if devices.cpu_cores() < 2:
-        pytest.skip("one core: the session has one device, nothing to compare")
-    assert len(jax.devices()) > 1, "the test session should run several CPU devices"
-    code = ("from mjx_biped import training; import jax, sys; assert len(jax.devices()) == 1; "
-            f"training.train(training.RunConfig(epochs=20, **{SMALL!r}), sys.argv[1], progress=False)")
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
+def test_one_device_gives_the_same_run_as_two(full_run, tmp_path):
+    """The chain axis is sharded over the local devices: 1 and 2 devices give bit-identical runs.
+
+    The session runs ``devices.use_cpu_cores()`` (2 devices on 2 cores); a
+    subprocess runs the same config with the other count, forced by
+    ``XLA_FLAGS=--xla_force_host_platform_device_count``, and both the plain
+    run and a replica-exchange run with automatic T0 must match.
+    """
+    from test_exchange import EXCHANGE
+
+    here = len(jax.devices())
+    assert here in (1, 2), "the test session should run one CPU device per core (1 or 2 here)"
+    other = 1 if here == 2 else 2
+    code = ("from mjx_biped import training; import jax, sys; "
+            f"assert len(jax.devices()) == {other}, jax.devices(); "
+            f"training.train(training.RunConfig(epochs=20, **{SMALL!r}), sys.argv[1] + '/plain', progress=False); "
+            f"training.train(training.RunConfig(epochs=8, **{EXCHANGE!r}), sys.argv[1] + '/exchange', progress=False)")
+    env = {**os.environ, "XLA_FLAGS": f"{devices.DEVICE_FLAG}={other}"}
     subprocess.run([sys.executable, "-c", code, str(tmp_path)], check=True, env=env, timeout=300,
                    capture_output=True)
-    with Checkpoints(tmp_path / "checkpoints") as ckpt:
-        one_device = ckpt.restore(training.abstract_state(full_run.config))
-    states_equal(one_device, full_run.state)
+    with Checkpoints(tmp_path / "plain" / "checkpoints") as ckpt:
+        states_equal(ckpt.restore(training.abstract_state(full_run.config)), full_run.state)
+    cfg = training.RunConfig(epochs=8, **EXCHANGE)
+    ours = training.train(cfg, tmp_path / "here", progress=False)
+    with Checkpoints(tmp_path / "exchange" / "checkpoints") as ckpt:
+        states_equal(ckpt.restore(training.abstract_state(cfg)), ours.state)
 
 
 def test_load_controllers_returns_the_best_networks(full_run, task_fns):
@@ -135,6 +148,16 @@ def run_cli(capsys, *args):
     (["--seed", str(2 ** 32)], "--seed"),
     (["--delta-epoch", "3000000000"], "--delta-epoch"),
     (["--hidden", ""], "--hidden"),
+    (["--auto-T0", "1.5"], "--auto-T0"),
+    (["--auto-T0", "-0.2"], "--auto-T0"),
+    (["--auto-T0", "0.8", "--greedy"], "--greedy"),
+    (["--auto-T0", "0.8", "--auto-T0-samples", "0"], "--auto-T0-samples"),
+    (["--auto-T0", "0.8", "--auto-T0-pilots", "-1"], "--auto-T0-pilots"),
+    (["--ladder-rungs", "3"], "--ladder-rungs"),  # 64 chains
+    (["--ladder-rungs", "0"], "--ladder-rungs"),
+    (["--ladder-rungs", "4", "--ladder-top", "0.5"], "--ladder-top"),
+    (["--exchange-every", "5"], "--ladder-rungs"),
+    (["--ladder-rungs", "4", "--exchange-every", "-1"], "--exchange-every"),
 ])
 def test_bad_values_exit_2_with_one_line(capsys, tmp_path, args, needle):
     code, err = run_cli(capsys, "--run-dir", str(tmp_path / "new"), *args)
