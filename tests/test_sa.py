@@ -194,13 +194,21 @@ def test_temperature_for_acceptance_solves_on_the_sample():
         sa.temperature_for_acceptance(d, 1.0)
 
 
+@pytest.fixture(scope="module")
+def offline_runner():
+    """The offline task's engine at 32 chains, K = 100 (targets share its compilations)."""
+    from mjx_biped import training
+
+    return training.make_engine(training.RunConfig(chains=32, k=100))[0]
+
+
 @pytest.mark.parametrize("target", [0.8, 0.2])
-def test_auto_t0_accepts_the_target_share_of_worse_moves_at_the_start(target):
+def test_auto_t0_accepts_the_target_share_of_worse_moves_at_the_start(offline_runner, target):
     """On the offline task, the first epoch at the automatic T0 accepts ``target`` of its worse moves (± 5 points)."""
     from mjx_biped import training
 
     cfg = training.RunConfig(chains=32, k=100, t0_acceptance=target)
-    runner, _ = training.make_engine(cfg)
+    runner = offline_runner
     settings, state = training.start(cfg, runner)
     assert float(settings.schedule.t0[0]) == float(settings.schedule.t_reheat[0]) > 0
     _, info = runner.run(state, settings, n_epochs=1)
