@@ -55,13 +55,20 @@ def test_evosax_missing_says_why_or_nothing():
 
 
 @pytest.mark.parametrize("name,population", [("SimulatedAnnealing", 8), ("CMA_ES", 8)])
-def test_evosax_algorithms_run_on_the_energy(start, name, population):
+def test_evosax_algorithms_run_on_the_energy(name, population):
+    """On the offline task with a hidden layer of 4 (184 parameters: CMA-ES eigendecomposes a P x P matrix)."""
     reason = baselines.evosax_missing()
     if reason:
         pytest.skip(reason)
-    problem, settings, state = start
+    from mjx_biped import offline
+
+    cfg = training.RunConfig(chains=4, k=20, hidden=(4,))
+    problem = offline.make(cfg.task)
+    runner, _ = training.make_engine(cfg)
+    settings = cfg.settings()
+    state = training.init_state(cfg, runner, settings)
     w = jax.tree.map(lambda x: x[0], settings.task)
-    opt, defaults = baselines.evosax_algorithm(name, problem.energy, CFG.task.mlp.n_params, population)
+    opt, defaults = baselines.evosax_algorithm(name, problem.energy, cfg.task.mlp.n_params, population)
     hyper = baselines.EvosaxHyper(defaults, w)
     runner = baselines.make_runner(opt, max_devices=1 if name == "CMA_ES" else None)
     trace = baselines.run_budget(opt, hyper, state.key[0], state.params[0], budget=5 * population, steps_per_call=5,
