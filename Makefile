@@ -3,6 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+EVOSAX_STAMP := $(VENV)/.installed-evosax
 
 .PHONY: run online sweep test bench viewer video clean
 
@@ -29,10 +30,16 @@ sweep: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
-## bench: side-by-side benchmarks (offline SA, online loop vs native MuJoCo); writes their tables into BENCHMARKS.md
-bench: $(STAMP)
+$(EVOSAX_STAMP): $(STAMP)
+	$(PY) -m pip install --quiet -e '.[dev,evosax]'
+	touch $(EVOSAX_STAMP)
+
+## bench: side-by-side benchmarks (offline SA, online loop vs native MuJoCo, baselines with the optional evosax);
+## writes their tables into BENCHMARKS.md
+bench: $(EVOSAX_STAMP)
 	$(PY) benchmarks/offline.py --write BENCHMARKS.md
 	$(PY) benchmarks/online.py --write BENCHMARKS.md
+	$(PY) benchmarks/baselines.py --write BENCHMARKS.md
 
 ## viewer: open the model in MuJoCo's viewer (needs a display)
 viewer: $(STAMP)
