@@ -140,7 +140,7 @@ class Task(NamedTuple):
     """The energy's data for one cycle: what ``sa`` passes to ``energy`` as ``task``."""
 
     x: jax.Array  # [44] network inputs
-    target: jax.Array  # [20] target posture
+    target: jax.Array  # [20] target posture, support ankles with Algorithm 5's offsets
     com_offset: jax.Array  # [2] single support: measured ground COM − kinematic COM of the present joints; else 0
     weights: offline.Weights
 
@@ -264,6 +264,7 @@ def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
     net_slot = np.array([model.DOF_NAMES.index(n) for n in NET_JOINTS])
     net_joint = np.array([model.JOINT_NAMES.index(n) for n in NET_JOINTS])
     ankle_joint = np.array([model.JOINT_NAMES.index(n) for n in SUPPORT_ANKLES])
+    ankle_slot = np.array([model.DOF_NAMES.index(n) for n in SUPPORT_ANKLES])
     sensor_site = m.sensor_objid[[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, n)
                                   for n in model.FOOT_SENSOR_NAMES]]
     left_sole, right_sole = (int(s) for s in b.sole_site)
@@ -308,7 +309,9 @@ def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
         target = settings.motion[robot.target]
         present = jnp.zeros(len(model.DOF_NAMES), jnp.float32).at[moving].set(obs.joints)
         offset = jnp.where(single_support(obs), obs.com - com_kin(present)[:2], 0.0)
-        return Task(inputs(obs, target), target, offset, settings.sa.task)
+        # The commanded posture's support ankles carry Algorithm 5's offsets.
+        commanded = target.at[ankle_slot].add(robot.balance)
+        return Task(inputs(obs, target), commanded, offset, settings.sa.task)
 
     def single_support(obs: Observation):
         return jnp.sum(obs.sensors[4:]) <= controller.min_support_load * weight

@@ -443,20 +443,14 @@ def _counts_dtype(k: int):
 
 
 def _start(config: training.RunConfig, runner) -> tuple:
-    """A setting's settings ``[1]`` and state ``[1, C]`` at epoch 0, made as a single run makes them.
-
-    Where ``training.start`` exists (it resolves an automatic T0), it is used;
-    otherwise ``RunConfig.settings`` and ``training.init_state``.
-    """
-    if hasattr(training, "start"):
-        return training.start(config, runner)
-    settings = config.settings()
-    return settings, training.init_state(config, runner, settings)
+    """A setting's settings ``[1]`` and state ``[1, C]`` at epoch 0, made as a single run makes them
+    (``training.start``: it resolves an automatic T0)."""
+    return training.start(config, runner)
 
 
 def _exchange(static: training.RunConfig):
     """The replica-exchange swap round of a static shape (``training.make_exchange``), or None."""
-    return training.make_exchange(static) if hasattr(training, "make_exchange") else None
+    return training.make_exchange(static)
 
 
 def run_group(sweep: Sweep, group: Group, on_chunk: Callable[[int], None] = lambda n: None) -> dict[str, np.ndarray]:
