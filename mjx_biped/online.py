@@ -20,10 +20,8 @@ import argparse
 import csv
 import dataclasses
 import datetime
-import json
 import math
 import pathlib
-import shutil
 import sys
 import time
 from typing import NamedTuple
@@ -32,17 +30,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_biped import balance, devices, motion, offline, perturbation, plots, sa
+from mjx_biped import balance, devices, motion, offline, perturbation, plots, rundir, sa
 from mjx_biped.anneal import _Parser, _pair, _show, _widths
 from mjx_biped.checkpoint import CheckpointError, Checkpoints
 from mjx_biped.schedule import make_schedule
-from mjx_biped.training import INT32_MAX, ConfigError
+from mjx_biped.rundir import ConfigError, JsonConfig
+from mjx_biped.training import INT32_MAX
 
 DT = 0.004  # s per control cycle: one physics step of assets/biped.xml
 
 
 @dataclasses.dataclass(frozen=True)
-class OnlineConfig:
+class OnlineConfig(JsonConfig):
     """Everything that defines an online run.
 
     Attributes:
@@ -159,18 +158,6 @@ class OnlineConfig:
         motions = np.repeat([motion.load(self.motion, g[1], g[2]) for g in groups], self.chains, axis=0)
         return batched._replace(perturbation=perturbation.make(tilt, mass), motion=jnp.asarray(motions))
 
-    def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), indent=2)
-
-    @classmethod
-    def from_json(cls, text: str) -> OnlineConfig:
-        d = json.loads(text)
-        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ConfigError(f"config.json has unknown keys {sorted(unknown)}")
-        for name in ("limits_w", "limits_v", "hidden"):
-            d[name] = tuple(d[name])
-        return cls(**d)
 
 
 FLAGS = {"t0": "--T0", "k": "-K"}
@@ -201,28 +188,9 @@ def _on_disk(robots, cycle) -> dict:
     return {"leaves": leaves, "cycle": jnp.int32(cycle)}
 
 
-def _fresh_dir(run_dir: pathlib.Path, overwrite: bool) -> None:
-    if run_dir.exists() and not run_dir.is_dir():
-        raise ConfigError(f"run directory {run_dir} exists and is not a directory")
-    if run_dir.exists() and any(run_dir.iterdir()):
-        if not overwrite:
-            raise ConfigError(f"run directory {run_dir} is not empty: pass --resume to continue it "
-                              "or --overwrite to replace it")
-        if not (run_dir / "config.json").is_file():
-            raise ConfigError(f"{run_dir} is not empty and is not a run directory (no config.json): "
-                              "--overwrite replaces run directories only")
-        shutil.rmtree(run_dir)
-    (run_dir / "records").mkdir(parents=True)
-
-
 def load_config(run_dir: pathlib.Path) -> OnlineConfig:
-    path = pathlib.Path(run_dir) / "config.json"
-    if not path.is_file():
-        raise ConfigError(f"{run_dir} is not a run directory (no config.json): nothing to resume")
-    try:
-        return OnlineConfig.from_json(path.read_text())
-    except (json.JSONDecodeError, TypeError, KeyError) as err:
-        raise ConfigError(f"{path} is unreadable: {err}") from None
+    """The ``OnlineConfig`` a run directory was made with."""
+    return rundir.load_config(run_dir, OnlineConfig)
 
 
 def restore(run_dir: pathlib.Path, config: OnlineConfig, online: balance.Online,
@@ -253,7 +221,8 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
     online = balance.make(config.controller)
     settings = config.settings()
     if not resume:
-        _fresh_dir(run_dir, overwrite)
+        rundir.prepare(run_dir, overwrite)
+        (run_dir / "records").mkdir()
     if resume:
         robots, cycle = restore(run_dir, config, online, settings)
         if cycle > config.max_cycles:

@@ -13,7 +13,6 @@ and reports completed / fell per group, into ``<run>/retrained/``.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import pathlib
 import sys

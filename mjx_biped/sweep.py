@@ -825,7 +825,6 @@ def fastest(settings: list[Setting]) -> list[Setting]:
 def report_md(sweep: Sweep, settings: list[Setting], rows: list[dict]) -> str:
     """``REPORT.md``: each comparison in one sentence with its numbers, then the table of all settings."""
     base = settings[sweep.baseline] if sweep.baseline is not None else None
-    first = settings[0].config
     lines = [f"# Sweep `{sweep.name}`", ""]
     if sweep.description:
         lines += [sweep.description.strip(), ""]

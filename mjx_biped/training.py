@@ -13,10 +13,8 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import json
 import math
 import pathlib
-import shutil
 import time
 from typing import Callable, NamedTuple
 
@@ -24,18 +22,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_biped import exchange, offline, plots, sa
+from mjx_biped import exchange, offline, plots, rundir, sa
 from mjx_biped.checkpoint import Checkpoints, CheckpointError
 from mjx_biped.mlp import MLP
+from mjx_biped.rundir import ConfigError, JsonConfig
 from mjx_biped.schedule import make_schedule
 
 
-class ConfigError(ValueError):
-    """A run cannot start as asked; the message says what to change."""
-
-
 @dataclasses.dataclass(frozen=True)
-class RunConfig:
+class RunConfig(JsonConfig):
     """Everything that defines an offline run.  Paper values are the defaults.
 
     Attributes:
@@ -168,18 +163,6 @@ class RunConfig:
         )
         return jax.tree.map(lambda x: x[None], s)
 
-    def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), indent=2)
-
-    @classmethod
-    def from_json(cls, text: str) -> RunConfig:
-        d = json.loads(text)
-        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ConfigError(f"config.json has unknown keys {sorted(unknown)}")
-        for name in ("limits_w", "limits_v", "hidden"):
-            d[name] = tuple(d[name])
-        return cls(**d)
 
 
 INT32_MAX = int(np.iinfo(np.int32).max)
@@ -303,22 +286,8 @@ def abstract_state(config: RunConfig, runner: sa.Runner | None = None) -> sa.Cha
 
 
 def prepare_run_dir(run_dir: pathlib.Path, config: RunConfig, overwrite: bool) -> None:
-    """Creates a fresh run directory, refusing a non-empty one unless ``overwrite``.
-
-    ``overwrite`` replaces only a run directory (one holding ``config.json``):
-    any other non-empty folder is refused, so a mistyped path never deletes data.
-    """
-    if run_dir.exists() and not run_dir.is_dir():
-        raise ConfigError(f"run directory {run_dir} exists and is not a directory")
-    if run_dir.exists() and any(run_dir.iterdir()):
-        if not overwrite:
-            raise ConfigError(f"run directory {run_dir} is not empty: pass --resume to continue it "
-                              "or --overwrite to replace it")
-        if not (run_dir / "config.json").is_file():
-            raise ConfigError(f"{run_dir} is not empty and is not a run directory (no config.json): "
-                              "--overwrite replaces run directories only")
-        shutil.rmtree(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    """Creates a fresh run directory (``rundir.prepare``'s overwrite rule) with its config and metrics header."""
+    rundir.prepare(run_dir, overwrite)
     (run_dir / "config.json").write_text(config.to_json())
     with open(run_dir / "metrics.csv", "w", newline="") as f:
         csv.writer(f).writerow(METRIC_FIELDS)
@@ -326,13 +295,7 @@ def prepare_run_dir(run_dir: pathlib.Path, config: RunConfig, overwrite: bool) -
 
 def load_config(run_dir: pathlib.Path) -> RunConfig:
     """The ``RunConfig`` a run directory was made with."""
-    path = pathlib.Path(run_dir) / "config.json"
-    if not path.is_file():
-        raise ConfigError(f"{run_dir} is not a run directory (no config.json): nothing to resume")
-    try:
-        return RunConfig.from_json(path.read_text())
-    except (json.JSONDecodeError, TypeError, KeyError) as err:
-        raise ConfigError(f"{path} is unreadable: {err}") from None
+    return rundir.load_config(run_dir, RunConfig)
 
 
 def _metrics_up_to(path: pathlib.Path, epoch: int) -> list[list[str]]:

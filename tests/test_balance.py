@@ -6,7 +6,6 @@ chunk length serve every test, so the loop compiles once.
 """
 
 import dataclasses
-import pathlib
 
 import jax
 import jax.numpy as jnp

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from mjx_biped import sweep, training
+from mjx_biped import sweep
 
 # 7 settings of one static shape (4 chains, K = 10, 10 epochs), 2 per group: 4 groups,
 # the last padded, all one compiled program.
