@@ -314,7 +314,9 @@ def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
         return Task(inputs(obs, target), commanded, offset, settings.sa.task)
 
     def single_support(obs: Observation):
-        return jnp.sum(obs.sensors[4:]) <= controller.min_support_load * weight
+        """On the left foot alone (both feet unloaded, as before the first contact forces, is not)."""
+        least = controller.min_support_load * weight
+        return (jnp.sum(obs.sensors[4:]) <= least) & (jnp.sum(obs.sensors[:4]) > least)
 
     def init(key, settings: Settings) -> Robot:
         mxr = overrides.apply(mx, settings.perturbation)
