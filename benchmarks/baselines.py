@@ -40,7 +40,7 @@ import optax
 from mjx_biped import baselines, devices, offline, sa, training
 
 # The benchmarks' shared helpers (this script's folder is on sys.path when it runs).
-from common import code_version, cpu_model, spread, write_section
+from common import code_version, cpu_model, publish, spread
 
 START, END = "<!-- baselines-bench:start -->", "<!-- baselines-bench:end -->"
 
@@ -251,12 +251,7 @@ def main(argv: list[str] | None = None) -> int:
     t = time.perf_counter()
     results, extra = measure(plan)
     section = render(results, extra, plan, command, args.quick)
-    print(section)
-    if args.write:
-        write_section(args.write, section, START, END)
-        log(f"wrote the section into {args.write}")
-    log(f"done in {time.perf_counter() - t:.0f} s")
-    return 0
+    return publish(section, args.write, START, END, log, t)
 
 
 if __name__ == "__main__":

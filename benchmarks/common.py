@@ -53,3 +53,15 @@ def write_section(path: str, section: str, start: str, end: str) -> None:
         text = text.rstrip("\n") + "\n\n" + section + "\n"
     with open(path, "w") as f:
         f.write(text)
+
+
+def publish(section: str, path: str | None, start: str, end: str, log, t_start: float) -> int:
+    """Prints a benchmark's markdown section, writes it into ``path`` (if given) and logs the wall time."""
+    import time
+
+    print(section)
+    if path:
+        write_section(path, section, start, end)
+        log(f"wrote the section into {path}")
+    log(f"done in {time.perf_counter() - t_start:.0f} s")
+    return 0

@@ -39,7 +39,7 @@ import jax
 import mujoco
 import numpy as np
 
-from common import code_version, cpu_model, peak_rss_mib, spread, write_section
+from common import code_version, cpu_model, peak_rss_mib, publish, spread
 from mjx_biped import devices, model, offline, training
 
 CHAINS = (1, 8, 64, 256)
@@ -431,12 +431,7 @@ def main(argv: list[str] | None = None) -> int:
         log(f"chains {ONE_DEVICE_CHAINS}: starting a worker on one XLA device")
         results.append(run_worker(ONE_DEVICE_CHAINS, args.quick, one_device=True))
     section = render(results, command, plan, args.quick)
-    print(section)
-    if args.write:
-        write_section(args.write, section, START, END)
-        log(f"wrote the section into {args.write}")
-    log(f"done in {time.perf_counter() - t:.0f} s")
-    return 0
+    return publish(section, args.write, START, END, log, t)
 
 
 if __name__ == "__main__":

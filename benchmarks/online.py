@@ -54,7 +54,7 @@ import threading
 import time
 from typing import NamedTuple
 
-from common import code_version, cpu_model, peak_rss_mib, spread, write_section
+from common import code_version, cpu_model, peak_rss_mib, publish, spread
 
 CONFIG_KW = dict(tilt_deg=0.0, added_mass=0.0, delta_c=0.0005)  # clean robots only; Δc large enough to move
 ROBOTS = (1, 64, 256)
@@ -504,12 +504,7 @@ def main(argv: list[str] | None = None) -> int:
             loads.append(os.getloadavg()[0])
             results.append(run_worker(kind, robots, args.quick, plan))
     section = render(results, command, plan, args.quick, (load_before, load_average(), min(loads), max(loads)))
-    print(section)
-    if args.write:
-        write_section(args.write, section, START, END)
-        log(f"wrote the section into {args.write}")
-    log(f"done in {time.perf_counter() - t:.0f} s")
-    return 0
+    return publish(section, args.write, START, END, log, t)
 
 
 if __name__ == "__main__":
