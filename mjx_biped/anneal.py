@@ -11,14 +11,12 @@ changing nothing on disk.
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import datetime
 import pathlib
 import sys
 
 import numpy as np
 
-from mjx_biped import devices, offline, sa, training
+from mjx_biped import devices, offline, rundir, sa, training
 from mjx_biped.checkpoint import CheckpointError
 
 DEFAULTS = training.RunConfig()
@@ -105,32 +103,8 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def _show(value) -> str:
-    return ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
-
-
-def _explicit(ns: argparse.Namespace) -> dict:
-    fields = {f.name for f in dataclasses.fields(training.RunConfig)}
-    return {k: v for k, v in vars(ns).items() if k in fields and v is not None}
-
-
 def _config(ns: argparse.Namespace) -> tuple[training.RunConfig, pathlib.Path]:
-    given = _explicit(ns)
-    if ns.resume:
-        if ns.run_dir is None:
-            raise training.ConfigError("--resume needs --run-dir")
-        if ns.overwrite:
-            raise training.ConfigError("--resume and --overwrite exclude each other")
-        stored = training.load_config(ns.run_dir)
-        clash = {k: v for k, v in given.items() if k not in RESUMABLE and getattr(stored, k) != v}
-        if clash:
-            k, v = next(iter(clash.items()))
-            raise training.ConfigError(
-                f"{ns.run_dir} was made with {training.flag(k)} {_show(getattr(stored, k))}; it cannot "
-                f"resume with {_show(v)} (only {', '.join(sorted(map(training.flag, RESUMABLE)))} may change)")
-        return dataclasses.replace(stored, **{k: v for k, v in given.items() if k in RESUMABLE}), ns.run_dir
-    run_dir = ns.run_dir or pathlib.Path("runs") / datetime.datetime.now(datetime.UTC).strftime("anneal-%Y%m%d-%H%M%S")
-    return training.RunConfig(**given), run_dir
+    return rundir.config_from_args(ns, training.RunConfig, training.load_config, RESUMABLE, training.flag, "anneal")
 
 
 def summary_table(result: training.Result) -> str:

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import datetime
 import math
 import pathlib
 import sys
@@ -31,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_biped import balance, devices, motion, offline, perturbation, plots, rundir, sa
-from mjx_biped.anneal import _Parser, _pair, _show, _widths
+from mjx_biped.anneal import _Parser, _pair, _widths
 from mjx_biped.checkpoint import CheckpointError, Checkpoints
 from mjx_biped.schedule import make_schedule
 from mjx_biped.rundir import ConfigError, JsonConfig
@@ -400,22 +399,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 def _config(ns: argparse.Namespace) -> tuple[OnlineConfig, pathlib.Path]:
-    fields = {f.name for f in dataclasses.fields(OnlineConfig)}
-    given = {k: v for k, v in vars(ns).items() if k in fields and v is not None}
-    if ns.resume:
-        if ns.run_dir is None:
-            raise ConfigError("--resume needs --run-dir")
-        if ns.overwrite:
-            raise ConfigError("--resume and --overwrite exclude each other")
-        stored = load_config(ns.run_dir)
-        clash = {k: v for k, v in given.items() if k not in RESUMABLE and getattr(stored, k) != v}
-        if clash:
-            k, v = next(iter(clash.items()))
-            raise ConfigError(f"{ns.run_dir} was made with {flag(k)} {_show(getattr(stored, k))}; it cannot resume "
-                              f"with {_show(v)} (only {', '.join(sorted(map(flag, RESUMABLE)))} may change)")
-        return dataclasses.replace(stored, **{k: v for k, v in given.items() if k in RESUMABLE}), ns.run_dir
-    run_dir = ns.run_dir or pathlib.Path("runs") / datetime.datetime.now(datetime.UTC).strftime("online-%Y%m%d-%H%M%S")
-    return OnlineConfig(**given), run_dir
+    return rundir.config_from_args(ns, OnlineConfig, load_config, RESUMABLE, flag, "online")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -8,7 +8,9 @@ a mistyped path never deletes data.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import datetime
 import json
 import pathlib
 import shutil
@@ -61,3 +63,28 @@ def load_config(run_dir: pathlib.Path, cls):
         return cls.from_json(path.read_text())
     except (json.JSONDecodeError, TypeError, KeyError) as err:
         raise ConfigError(f"{path} is unreadable: {err}") from None
+
+
+def _show(value) -> str:
+    return ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
+
+
+def config_from_args(ns: argparse.Namespace, cls, load, resumable: set[str], flag, prefix: str):
+    """``(config, run_dir)`` of a CLI call: the flags given (not None) over ``cls``'s defaults, or on
+    ``--resume`` over the stored config, where only the ``resumable`` fields may change."""
+    fields = {f.name for f in dataclasses.fields(cls)}
+    given = {k: v for k, v in vars(ns).items() if k in fields and v is not None}
+    if ns.resume:
+        if ns.run_dir is None:
+            raise ConfigError("--resume needs --run-dir")
+        if ns.overwrite:
+            raise ConfigError("--resume and --overwrite exclude each other")
+        stored = load(ns.run_dir)
+        clash = {k: v for k, v in given.items() if k not in resumable and getattr(stored, k) != v}
+        if clash:
+            k, v = next(iter(clash.items()))
+            raise ConfigError(f"{ns.run_dir} was made with {flag(k)} {_show(getattr(stored, k))}; it cannot resume "
+                              f"with {_show(v)} (only {', '.join(sorted(map(flag, resumable)))} may change)")
+        return dataclasses.replace(stored, **{k: v for k, v in given.items() if k in resumable}), ns.run_dir
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%d-%H%M%S")
+    return cls(**given), ns.run_dir or pathlib.Path("runs") / f"{prefix}-{stamp}"
