@@ -1,9 +1,9 @@
 """Baselines on the offline energy at the same evaluation budget: energy reached and evaluations/s.
 
 Every method minimises the same energy (Eq. 3 of the default offline task,
-``offline.make(task).energy``) from the same initial parameters (the engine's
+``objective.make(task).energy``) from the same initial parameters (the engine's
 init, uniform in LimitsW, one set per chain) through the same harness
-(``mjx_biped.baselines``: chains vmapped, sharded over the local devices):
+(``mjx_biped.engine.baselines``: chains vmapped, sharded over the local devices):
 our SA engine (paper schedule, automatic T0, greedy T = 0), Adam (optax) at
 three learning rates, and, if the optional extra is installed, evosax's
 ``SimulatedAnnealing`` (its defaults, and matched to our step size and
@@ -37,7 +37,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mjx_biped import baselines, devices, offline, sa, training
+from mjx_biped.engine import baselines, devices, sa
+from mjx_biped.tasks.offline import objective, training
 
 # The benchmarks' shared helpers (this script's folder is on sys.path when it runs).
 from common import code_version, cpu_model, publish, spread
@@ -129,7 +130,7 @@ class Measured(NamedTuple):
 
 def measure(plan: Plan) -> tuple[list[Measured], dict]:
     cfg = training.RunConfig(chains=plan.chains, k=100, t0_acceptance=0.8)
-    problem = offline.make(cfg.task)
+    problem = objective.make(cfg.task)
     kernel = sa.make_kernel(cfg.engine, problem.energy, problem.incremental)
     runner, _ = training.make_engine(cfg)
     settings, state = training.start(cfg, runner)

@@ -7,7 +7,7 @@ postures, K = 100, one weight per proposal), built with the library API
 256 chains.  The baseline is a straightforward single-chain NumPy loop of the
 same algorithm written here (float64, a NumPy MLP and a NumPy forward
 kinematics built from the MjModel's arrays); before anything is timed it is
-asserted to compute the same energy as ``offline.make(offline.Task())``.
+asserted to compute the same energy as ``objective.make(objective.Task())``.
 
 Each chain count runs in its own subprocess (peak RSS is that process's
 ``ru_maxrss``), which reports the first ``runner.run`` call (compile + one run),
@@ -15,9 +15,9 @@ the steady call time, and the median over repeats of the steady state.  The
 machine is noisy, so each engine repeat is followed by a NumPy repeat in the
 same process, and a row's ratio is against the NumPy repeats interleaved with it.
 
-    python benchmarks/offline.py                       # print the table
-    python benchmarks/offline.py --write BENCHMARKS.md # also replace its section there
-    python benchmarks/offline.py --quick               # smoke run (1 and 8 chains)
+    python benchmarks/objective.py                       # print the table
+    python benchmarks/objective.py --write BENCHMARKS.md # also replace its section there
+    python benchmarks/objective.py --quick               # smoke run (1 and 8 chains)
 """
 
 from __future__ import annotations
@@ -40,7 +40,9 @@ import mujoco
 import numpy as np
 
 from common import code_version, cpu_model, peak_rss_mib, publish, spread
-from mjx_biped import devices, model, offline, training
+from mjx_biped.engine import devices
+from mjx_biped.robot import model
+from mjx_biped.tasks.offline import objective, training
 
 CHAINS = (1, 8, 64, 256)
 # Also measured: 64 chains on JAX's default CPU set-up (one device, multi-threaded).
@@ -133,7 +135,7 @@ class Tree(NamedTuple):
 
 
 def tree_of(m: mujoco.MjModel, support: str) -> Tree:
-    """Reads the tree from ``m`` with the semantics of ``mjx_biped.kinematics`` (hinges only move)."""
+    """Reads the tree from ``m`` with the semantics of ``mjx_biped.robot.kinematics`` (hinges only move)."""
     b = model.index(m)
     slot_of_joint = {int(j): s for s, j in enumerate(b.dof_joint) if j >= 0}
     hinge = mujoco.mjtJoint.mjJNT_HINGE
@@ -170,8 +172,8 @@ def com_in_sole(tree: Tree, postures: np.ndarray) -> np.ndarray:
     return np.einsum("nji,nj->ni", r_sole, com - p_sole)
 
 
-def numpy_energy(tree: Tree, task: offline.Task, alpha: float, beta: float):
-    """Eq. 3 in NumPy: ``alpha * error_equal + beta * error_cm`` as ``mjx_biped.offline``."""
+def numpy_energy(tree: Tree, task: objective.Task, alpha: float, beta: float):
+    """Eq. 3 in NumPy: ``alpha * error_equal + beta * error_cm`` as ``mjx_biped.tasks.offline.objective``."""
     x = task.postures().astype(np.float64)
     sizes = task.mlp.sizes
 
@@ -186,7 +188,7 @@ def numpy_energy(tree: Tree, task: offline.Task, alpha: float, beta: float):
 
 
 def temperature(epoch: int, cfg: training.RunConfig) -> float:
-    """``mjx_biped.schedule.temperature`` for the run's (non-greedy) schedule, in Python floats."""
+    """``mjx_biped.engine.schedule.temperature`` for the run's (non-greedy) schedule, in Python floats."""
     delta_epoch = cfg.delta_epoch or math.inf
     start = cfg.t0 if epoch < delta_epoch or cfg.t_reheat is None else cfg.t_reheat
     return start * cfg.delta_t ** ((epoch % delta_epoch) // cfg.temp_var)
@@ -228,10 +230,10 @@ def numpy_anneal(energy, chain: NumpyChain, n: int, cfg: training.RunConfig,
 
 # --- One chain count, in its own process ---------------------------------------------------------
 
-def check_same_energy(energy, task: offline.Task, cfg: training.RunConfig, n: int = 4) -> float:
+def check_same_energy(energy, task: objective.Task, cfg: training.RunConfig, n: int = 4) -> float:
     """Asserts the NumPy energy equals the JAX one (rtol 1e-4) on random parameters; returns max rel. err."""
-    jax_energy = jax.jit(offline.make(task).energy)
-    weights = offline.make_weights(cfg.alpha, cfg.beta, cfg.limits_w)
+    jax_energy = jax.jit(objective.make(task).energy)
+    weights = objective.make_weights(cfg.alpha, cfg.beta, cfg.limits_w)
     thetas = np.random.default_rng(1).uniform(*cfg.limits_w, (n, task.mlp.n_params)).astype(np.float32)
     ours = np.array([energy(t.astype(np.float64)) for t in thetas])
     theirs = np.array([float(jax_energy(t, weights)) for t in thetas])
@@ -255,7 +257,7 @@ def worker(chains: int, plan: Plan) -> dict:
     """Measures our engine at ``chains`` chains and the NumPy loop, interleaved."""
     rss_import = peak_rss_mib()
     cfg = training.RunConfig(chains=chains, k=K)
-    task = offline.Task()
+    task = objective.Task()
     energy = numpy_energy(tree_of(model.load(), task.support), task, cfg.alpha, cfg.beta)
     check_error = check_same_energy(energy, task, cfg)
 
@@ -401,7 +403,7 @@ def render(results: list[dict], command: str, plan: Plan, quick: bool) -> str:
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
-        prog="python benchmarks/offline.py",
+        prog="python benchmarks/objective.py",
         description="Offline SA throughput (proposals/s over all chains) of mjx_biped's engine at "
                     f"{', '.join(map(str, CHAINS))} chains, side by side with a NumPy single-chain loop "
                     "of the same algorithm and energy. Prints a markdown table.")
@@ -421,7 +423,7 @@ def main(argv: list[str] | None = None) -> int:
         devices.use_cpu_cores()
         print(json.dumps(worker(args.worker, plan)))
         return 0
-    command = shlex.join(["python", *(sys.argv if argv is None else ["benchmarks/offline.py", *argv])])
+    command = shlex.join(["python", *(sys.argv if argv is None else ["benchmarks/objective.py", *argv])])
     t = time.perf_counter()
     results = []
     for chains in QUICK_CHAINS if args.quick else CHAINS:

@@ -3,7 +3,7 @@
 Measures physics steps per second (robots x control cycles per second) of the
 online loop of Algorithm 3 (``balance.make(controller).run``: the eight joint
 networks, simulated annealing while the error is above Δe, the ankle rule and
-one ``mjx.step`` per cycle), built from ``online.OnlineConfig`` the way the CLI
+one ``mjx.step`` per cycle), built from ``training.OnlineConfig`` the way the CLI
 builds it, at 1, 64 and 256 robots.  To find where the time goes, the same
 robots and the same chunk are also run as:
 
@@ -30,10 +30,10 @@ no CPU for a minute is killed as deadlocked (peak RSS is that process's
 measures the loop without SA and with an Algorithm 4 buffer of one pair (what
 the 1024-pair buffer costs); it is not part of the default run.
 
-    python benchmarks/online.py                       # print the table
-    python benchmarks/online.py --write BENCHMARKS.md # also replace its section there
-    python benchmarks/online.py --quick               # smoke run (1 and 64 robots, short repeats)
-    python benchmarks/online.py --robots 64 --only loop-nosa-buf1   # one configuration
+    python benchmarks/training.py                       # print the table
+    python benchmarks/training.py --write BENCHMARKS.md # also replace its section there
+    python benchmarks/training.py --quick               # smoke run (1 and 64 robots, short repeats)
+    python benchmarks/training.py --robots 64 --only loop-nosa-buf1   # one configuration
 """
 
 from __future__ import annotations
@@ -106,7 +106,7 @@ def ramp_controls(m, config, n: int):
     """``[n, nu]`` the loop's set-point ramp without networks: toward each posture of the motion by ≤ Δc."""
     import numpy as np
 
-    from mjx_biped import model, motion
+    from mjx_biped.robot import model, motion
 
     b = model.index(m)
     postures = motion.load(config.motion)[:, b.moving_dof].astype(np.float64)
@@ -161,7 +161,7 @@ def bare_mjx(m, ctrl, robots: int, block: int):
     import numpy as np
     from mujoco import mjx
 
-    from mjx_biped import sa
+    from mjx_biped.engine import sa
 
     mx = mjx.put_model(m, impl="jax")
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
@@ -199,10 +199,12 @@ def worker(kind: Kind, robots: int, plan: Plan) -> dict:
     import jax.numpy as jnp
     import numpy as np
 
-    from mjx_biped import balance, model, online, sa
+    from mjx_biped.tasks.online import balance, training
+    from mjx_biped.robot import model
+    from mjx_biped.engine import sa
 
     rss_import = peak_rss_mib()
-    config = online.OnlineConfig(chains=robots, **CONFIG_KW)
+    config = training.OnlineConfig(chains=robots, **CONFIG_KW)
     m = model.load()
     if kind.name == "mjx-fast":
         m = copy.deepcopy(m)  # model.load() is cached: never mutate it
@@ -226,7 +228,7 @@ def worker(kind: Kind, robots: int, plan: Plan) -> dict:
         settings = config.settings()
         if kind.name.startswith("loop-nosa"):
             settings = settings._replace(max_epochs=jnp.zeros_like(settings.max_epochs))
-        state = jax.block_until_ready(online.init_robots(config, on, settings))
+        state = jax.block_until_ready(training.init_robots(config, on, settings))
         n_dev = sa.device_count_for(robots)
         call = lambda s: on.run(s, settings, plan.cycles)[0]
     setup_s = time.perf_counter() - t
@@ -459,7 +461,7 @@ def _version(dist: str) -> str:
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
-        prog="python benchmarks/online.py",
+        prog="python benchmarks/training.py",
         description="Online loop throughput (physics steps/s over all robots) of mjx_biped's controller loop at "
                     f"{', '.join(map(str, ROBOTS))} robots, with bare MJX and the loop without SA for the "
                     "breakdown, side by side with native MuJoCo on 2 threads. Prints a markdown table.")
@@ -487,13 +489,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     plan = QUICK if args.quick else FULL
     if args.worker is not None:
-        from mjx_biped import devices
+        from mjx_biped.engine import devices
 
         devices.use_cpu_cores()
         print(json.dumps(worker(KIND[args.worker[0]], int(args.worker[1]), plan)))
         return 0
     kinds = [KIND[k] for k in args.only.split(",")] if args.only else [k for k in KINDS if k.default]
-    command = shlex.join(["python", *(sys.argv if argv is None else ["benchmarks/online.py", *argv])])
+    command = shlex.join(["python", *(sys.argv if argv is None else ["benchmarks/training.py", *argv])])
     t = time.perf_counter()
     load_before = load_average()
     results, loads = [], []

@@ -2,7 +2,9 @@
 
 import pytest
 
-from mjx_biped import devices, model, offline
+from mjx_biped.engine import devices
+from mjx_biped.robot import model
+from mjx_biped.tasks.offline import objective
 
 # As the CLI does: one single-threaded XLA device per core, so every test of the
 # engine also runs its chain sharding (on 2 cores: 2 devices).
@@ -17,6 +19,6 @@ def mj_model():
 @pytest.fixture(scope="session")
 def task_fns():
     """``(task, energy, report)`` of the default offline task."""
-    task = offline.Task()
-    problem = offline.make(task)
+    task = objective.Task()
+    problem = objective.make(task)
     return task, problem.energy, problem.report

@@ -14,10 +14,12 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from mjx_biped import balance, model, motion, online, perturbation, retrain
+from mjx_biped.cli import online as online_cli
+from mjx_biped.tasks.online import balance, retrain, training
+from mjx_biped.robot import model, motion, perturbation
 
 CHUNK = 50
-CONFIG = online.OnlineConfig(chains=2, tilt_deg=5.0, added_mass=perturbation.PAPER_ADDED_MASS, hidden=(8,),
+CONFIG = training.OnlineConfig(chains=2, tilt_deg=5.0, added_mass=perturbation.PAPER_ADDED_MASS, hidden=(8,),
                              k=50, max_epochs=4, delta_c=0.01, delta_e=0.05, record_every=1,
                              chunk_cycles=CHUNK, max_cycles=2 * CHUNK, checkpoint_every=CHUNK)
 pytestmark = pytest.mark.timeout(900)
@@ -27,7 +29,7 @@ pytestmark = pytest.mark.timeout(900)
 def loop():
     on = balance.make(CONFIG.controller)
     settings = CONFIG.settings()
-    return on, settings, online.init_robots(CONFIG, on, settings)
+    return on, settings, training.init_robots(CONFIG, on, settings)
 
 
 def _run(on, robots, settings, chunks=2):
@@ -132,13 +134,13 @@ def test_nan_in_one_robot_leaves_the_others_bit_identical(loop, trajectory):
 @pytest.fixture(scope="module")
 def full_run(tmp_path_factory, loop):
     path = tmp_path_factory.mktemp("online") / "full"
-    return online.run(CONFIG, path, progress=False)
+    return training.run(CONFIG, path, progress=False)
 
 
 def test_resume_is_bit_exact(tmp_path, full_run):
     half = dataclasses.replace(CONFIG, max_cycles=CHUNK)
-    online.run(half, tmp_path / "r", progress=False)
-    resumed = online.run(CONFIG, tmp_path / "r", resume=True, progress=False)
+    training.run(half, tmp_path / "r", progress=False)
+    resumed = training.run(CONFIG, tmp_path / "r", resume=True, progress=False)
     key_free = lambda r: jax.tree.leaves(r._replace(chain=r.chain._replace(key=None)))
     for a, b in zip(key_free(resumed.robots), key_free(full_run.robots)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -177,7 +179,7 @@ def test_retrained_networks_fit_the_pairs_and_drive(full_run):
     (["--resume"], "--resume needs --run-dir"),
 ])
 def test_cli_rejects_bad_input_in_one_line(argv, message, tmp_path, capsys):
-    assert online.main([*argv, "--run-dir", str(tmp_path / "x")] if "--resume" not in argv else argv) == 2
+    assert online_cli.main([*argv, "--run-dir", str(tmp_path / "x")] if "--resume" not in argv else argv) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err
     assert not (tmp_path / "x").exists()
@@ -185,9 +187,9 @@ def test_cli_rejects_bad_input_in_one_line(argv, message, tmp_path, capsys):
 
 def test_cli_refuses_to_change_a_run_on_resume(full_run, capsys):
     before = sorted(p.name for p in full_run.run_dir.iterdir())
-    assert online.main(["--run-dir", str(full_run.run_dir), "--resume", "--delta-c", "0.001"]) == 2
+    assert online_cli.main(["--run-dir", str(full_run.run_dir), "--resume", "--delta-c", "0.001"]) == 2
     assert "--delta-c" in capsys.readouterr().err
-    assert online.main(["--run-dir", str(full_run.run_dir)]) == 2  # not empty, no --overwrite
+    assert online_cli.main(["--run-dir", str(full_run.run_dir)]) == 2  # not empty, no --overwrite
     assert sorted(p.name for p in full_run.run_dir.iterdir()) == before
 
 

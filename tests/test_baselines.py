@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_biped import baselines, sa, training
+from mjx_biped.engine import baselines, sa
+from mjx_biped.tasks.offline import training
 
 CFG = training.RunConfig(chains=4, k=20)
 
@@ -13,9 +14,9 @@ CFG = training.RunConfig(chains=4, k=20)
 @pytest.fixture(scope="module")
 def start():
     """The offline problem and the engine's initial parameters and keys, shared by every method."""
-    from mjx_biped import offline
+    from mjx_biped.tasks.offline import objective
 
-    problem = offline.make(CFG.task)
+    problem = objective.make(CFG.task)
     runner, _ = training.make_engine(CFG)
     settings = CFG.settings()
     state = training.init_state(CFG, runner, settings)
@@ -60,10 +61,10 @@ def test_evosax_algorithms_run_on_the_energy(name, population):
     reason = baselines.evosax_missing()
     if reason:
         pytest.skip(reason)
-    from mjx_biped import offline
+    from mjx_biped.tasks.offline import objective
 
     cfg = training.RunConfig(chains=4, k=20, hidden=(4,))
-    problem = offline.make(cfg.task)
+    problem = objective.make(cfg.task)
     runner, _ = training.make_engine(cfg)
     settings = cfg.settings()
     state = training.init_state(cfg, runner, settings)

@@ -7,8 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_biped import exchange, sa, training
-from mjx_biped.schedule import make_schedule
+from mjx_biped.engine import exchange, sa
+from mjx_biped.tasks.offline import training
+from mjx_biped.engine.schedule import make_schedule
 
 from test_training import SMALL, states_equal
 

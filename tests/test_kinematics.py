@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_biped import kinematics, model
+from mjx_biped.robot import kinematics, model
 
 
 def mujoco_com_in_sole(m, posture, foot=0):

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_biped.mlp import MLP
+from mjx_biped.engine.mlp import MLP
 
 
 def test_paper_network_has_840_parameters():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from mjx_biped import kinematics, model
+from mjx_biped.robot import kinematics, model
 
 # DESIGN.md §2.1: block masses at 1 g/cm³ (kg).
 MASSES = {

@@ -5,8 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_biped import offline, sa
-from mjx_biped.schedule import make_schedule
+from mjx_biped.tasks.offline import objective
+from mjx_biped.engine import sa
+from mjx_biped.engine.schedule import make_schedule
 
 P = 6
 
@@ -126,10 +127,10 @@ def test_blocks_and_devices_do_not_change_the_result():
 
 def test_blocks_do_not_change_the_offline_task(task_fns):
     """The real energy (rank-1 MLP + FK): blocks of 2 chains per device equal one vmap of all."""
-    from mjx_biped import training
+    from mjx_biped.tasks.offline import training
 
     cfg = training.RunConfig(chains=8, k=10)
-    problem = offline.make(cfg.task)
+    problem = objective.make(cfg.task)
     kernel = sa.make_kernel(cfg.engine, problem.energy, problem.incremental)
     settings = cfg.settings()
     results = []
@@ -197,7 +198,7 @@ def test_temperature_for_acceptance_solves_on_the_sample():
 @pytest.fixture(scope="module")
 def offline_runner():
     """The offline task's engine at 32 chains, K = 100 (targets share its compilations)."""
-    from mjx_biped import training
+    from mjx_biped.tasks.offline import training
 
     return training.make_engine(training.RunConfig(chains=32, k=100))[0]
 
@@ -205,7 +206,7 @@ def offline_runner():
 @pytest.mark.parametrize("target", [0.8, 0.2])
 def test_auto_t0_accepts_the_target_share_of_worse_moves_at_the_start(offline_runner, target):
     """On the offline task, the first epoch at the automatic T0 accepts ``target`` of its worse moves (± 5 points)."""
-    from mjx_biped import training
+    from mjx_biped.tasks.offline import training
 
     cfg = training.RunConfig(chains=32, k=100, t0_acceptance=target)
     runner = offline_runner

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_biped.schedule import make_schedule, temperature
+from mjx_biped.engine.schedule import make_schedule, temperature
 
 
 def test_paper_schedule_against_a_hand_table():

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from mjx_biped import sweep
+from mjx_biped.cli import sweep as sweep_cli
+from mjx_biped.sweep import core as sweep
 
 # 7 settings of one static shape (4 chains, K = 10, 10 epochs), 2 per group: 4 groups,
 # the last padded, all one compiled program.
@@ -49,7 +50,7 @@ def curves(out):
 def full(tmp_path_factory):
     """The tiny sweep run uninterrupted through the CLI."""
     path = tiny_file(tmp_path_factory.mktemp("full"))
-    assert sweep.main([str(path), "--no-progress"]) == 0
+    assert sweep_cli.main([str(path), "--no-progress"]) == 0
     return sweep.load(path)
 
 
@@ -171,18 +172,18 @@ def test_run_seed_depends_on_the_setting_not_its_position():
 def test_bad_sweep_files_exit_2_with_one_line_naming_the_key(capsys, tmp_path, text, needle):
     path = tmp_path / "bad.toml"
     path.write_text(f'out = "{tmp_path / "out"}"\n{text}\n')
-    assert sweep.main([str(path), "--no-progress"]) == 2
+    assert sweep_cli.main([str(path), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and needle in err and err.startswith(sweep.PROG), err
     assert not (tmp_path / "out").exists()
 
 
 def test_missing_file_and_foreign_directory(capsys, tmp_path):
-    assert sweep.main([str(tmp_path / "none.toml")]) == 2
+    assert sweep_cli.main([str(tmp_path / "none.toml")]) == 2
     assert "cannot read" in capsys.readouterr().err
     (tmp_path / "tiny").mkdir()
     (tmp_path / "tiny" / "notes.txt").write_text("precious")
-    assert sweep.main([str(tiny_file(tmp_path)), "--no-progress"]) == 2
+    assert sweep_cli.main([str(tiny_file(tmp_path)), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
     assert "not a sweep directory" in err and len(err.splitlines()) == 1
     assert [p.name for p in (tmp_path / "tiny").iterdir()] == ["notes.txt"]
@@ -191,11 +192,11 @@ def test_missing_file_and_foreign_directory(capsys, tmp_path):
 def test_cli_process_exit_code_help_and_plan(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[grid]\nt0 = []\n")
-    p = subprocess.run([sys.executable, "-m", "mjx_biped.sweep", str(bad)], capture_output=True, text=True, timeout=120)
+    p = subprocess.run([sys.executable, "-m", "mjx_biped.sweep.core", str(bad)], capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "Traceback" not in p.stderr and "grid.t0" in p.stderr
-    p = subprocess.run([sys.executable, "-m", "mjx_biped.sweep", "--help"], capture_output=True, text=True, timeout=120)
+    p = subprocess.run([sys.executable, "-m", "mjx_biped.sweep.core", "--help"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0 and "TOML" in p.stdout and "--max-groups" in p.stdout
-    p = subprocess.run([sys.executable, "-m", "mjx_biped.sweep", str(tiny_file(tmp_path)), "--plan"],
+    p = subprocess.run([sys.executable, "-m", "mjx_biped.sweep.core", str(tiny_file(tmp_path)), "--plan"],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 0 and "7 settings, 4 groups" in p.stdout and not (tmp_path / "tiny").exists()
 

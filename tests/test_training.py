@@ -10,8 +10,10 @@ import jax
 import numpy as np
 import pytest
 
-from mjx_biped import anneal, devices, offline, training
-from mjx_biped.checkpoint import CheckpointError, Checkpoints
+from mjx_biped.cli import anneal
+from mjx_biped.engine import devices
+from mjx_biped.tasks.offline import objective, training
+from mjx_biped.runs.checkpoint import CheckpointError, Checkpoints
 
 SMALL = dict(chains=4, k=10, chunk_epochs=5, checkpoint_every=5)
 
@@ -90,7 +92,7 @@ def test_one_device_gives_the_same_run_as_two(full_run, tmp_path):
     here = len(jax.devices())
     assert here in (1, 2), "the test session should run one CPU device per core (1 or 2 here)"
     other = 1 if here == 2 else 2
-    code = ("from mjx_biped import training; import jax, sys; "
+    code = ("from mjx_biped.tasks.offline import training; import jax, sys; "
             f"assert len(jax.devices()) == {other}, jax.devices(); "
             f"training.train(training.RunConfig(epochs=20, **{SMALL!r}), sys.argv[1] + '/plain', progress=False); "
             f"training.train(training.RunConfig(epochs=8, **{EXCHANGE!r}), sys.argv[1] + '/exchange', progress=False)")
@@ -109,7 +111,7 @@ def test_load_controllers_returns_the_best_networks(full_run, task_fns):
     task, energy, _ = task_fns
     ctrl = training.load_controllers(full_run.run_dir)
     assert ctrl.params.shape == (1, 4, 840) and ctrl.epoch == 20
-    w = offline.make_weights()
+    w = objective.make_weights()
     e = jax.vmap(energy, (0, None))(ctrl.params[0], w)
     np.testing.assert_allclose(np.asarray(e), np.asarray(ctrl.best_energy[0]), rtol=1e-5)
     assert ctrl(task.postures()).shape == (1, 4, 50, 20)
@@ -227,7 +229,7 @@ def test_resume_of_a_corrupt_checkpoint(capsys, tmp_path):
 
 
 def test_cli_process_exit_code_and_no_traceback(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "mjx_biped.anneal", "--chains", "0", "--run-dir", str(tmp_path / "x")],
+    p = subprocess.run([sys.executable, "-m", "mjx_biped.cli.anneal", "--chains", "0", "--run-dir", str(tmp_path / "x")],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "Traceback" not in p.stderr
     assert p.stderr.strip().splitlines()[-1].startswith("python -m mjx_biped.anneal: error:")

@@ -1,4 +1,4 @@
-"""The headless video of an online run (mjx_biped.video), on a synthetic 3-sample trajectory.
+"""The headless video of an online run (mjx_biped.viz.video), on a synthetic 3-sample trajectory.
 
 Rendering runs in a subprocess: MuJoCo chooses its GL back-end (MUJOCO_GL) when
 first imported, and this process imported it already.  The rendering tests skip
@@ -15,7 +15,9 @@ import sys
 import numpy as np
 import pytest
 
-from mjx_biped import model, video
+from mjx_biped.robot import model
+from mjx_biped.cli import video as video_cli
+from mjx_biped.viz import video
 
 HAS_OSMESA = ctypes.util.find_library("OSMesa") is not None
 HAS_VIDEO_EXTRA = all(importlib.util.find_spec(m) is not None for m in ("imageio", "imageio_ffmpeg", "PIL"))
@@ -47,7 +49,7 @@ def write_run(run_dir, n=3, groups=("clean", "mass 4.189 kg")):
 
 def render_cli(*args):
     env = dict(os.environ, MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="osmesa")
-    return subprocess.run([sys.executable, "-m", "mjx_biped.video", *map(str, args)],
+    return subprocess.run([sys.executable, "-m", "mjx_biped.viz.video", *map(str, args)],
                           capture_output=True, text=True, env=env, timeout=120)
 
 
@@ -97,7 +99,7 @@ def test_frame_samples_cap_the_length_and_stop_at_the_verdict():
 
 
 def error_of(capsys, *argv):
-    code = video.main([str(a) for a in argv])
+    code = video_cli.main([str(a) for a in argv])
     err = capsys.readouterr().err.strip()
     assert "\n" not in err
     return code, err

@@ -16,7 +16,7 @@ import pathlib
 import mujoco
 import numpy as np
 
-MODEL_PATH = pathlib.Path(__file__).resolve().parent.parent / "assets" / "biped.xml"
+MODEL_PATH = pathlib.Path(__file__).resolve().parents[2] / "assets" / "biped.xml"
 
 LEGS = ("ankle_pitch", "ankle_roll", "knee", "hip_pitch", "hip_roll")
 ARMS = ("shoulder_pitch", "shoulder_roll", "elbow")

@@ -22,7 +22,7 @@ import pathlib
 import mujoco
 import numpy as np
 
-from mjx_biped import model, perturbation
+from mjx_biped.robot import model, perturbation
 
 N_POSITIONS = 50
 FINAL_ANGLE = float(np.pi / 2)

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_biped.schedule import Schedule, temperature
+from mjx_biped.engine.schedule import Schedule, temperature
 
 Energy = Callable[[jax.Array, Any], jax.Array]
 
@@ -85,7 +85,7 @@ class ChainState(NamedTuple):
       accepted, worse, worse_accepted: cumulative counts of accepted proposals,
         proposals that raised the energy, and those of them accepted.
       t_scale: optional factor on the schedule's T for this chain (its rung on
-        a replica-exchange ladder, ``mjx_biped.exchange``); None (the default)
+        a replica-exchange ladder, ``mjx_biped.engine.exchange``); None (the default)
         runs every chain at the schedule's T.
     """
 

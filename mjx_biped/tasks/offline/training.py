@@ -22,11 +22,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_biped import exchange, offline, plots, rundir, sa
-from mjx_biped.checkpoint import Checkpoints, CheckpointError
-from mjx_biped.mlp import MLP
-from mjx_biped.rundir import ConfigError, JsonConfig
-from mjx_biped.schedule import make_schedule
+from mjx_biped.engine import exchange, sa
+from mjx_biped.tasks.offline import objective
+from mjx_biped.viz import plots
+from mjx_biped.runs import rundir
+from mjx_biped.runs.checkpoint import Checkpoints, CheckpointError
+from mjx_biped.engine.mlp import MLP
+from mjx_biped.runs.rundir import ConfigError, JsonConfig
+from mjx_biped.engine.schedule import make_schedule
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,7 +63,7 @@ class RunConfig(JsonConfig):
       t0_samples: proposals sampled per chain to choose T0.
       t0_pilots: pilot epochs that refine the sampled T0 (``auto_t0``).
       ladder_rungs: R; > 1 puts the chains on replica-exchange ladders of R
-        rungs (``mjx_biped.exchange``): chain c runs at T · ladder_top^(r/(R−1)),
+        rungs (``mjx_biped.engine.exchange``): chain c runs at T · ladder_top^(r/(R−1)),
         r = c mod R.
       ladder_top: the hottest rung's temperature over the coldest's.
       exchange_every: N, epochs between swap rounds on the ladders (0: none).
@@ -139,8 +142,8 @@ class RunConfig(JsonConfig):
             raise ConfigError("--exchange-every needs a ladder: --ladder-rungs of 2 or more")
 
     @property
-    def task(self) -> offline.Task:
-        return offline.Task(hidden=tuple(self.hidden))
+    def task(self) -> objective.Task:
+        return objective.Task(hidden=tuple(self.hidden))
 
     @property
     def engine(self) -> sa.Config:
@@ -159,7 +162,7 @@ class RunConfig(JsonConfig):
             schedule=make_schedule(t0, self.delta_t, self.temp_var, self.delta_epoch, t_reheat),
             limits_v=jnp.asarray(self.limits_v, jnp.float32),
             target_energy=jnp.float32(self.target_energy),
-            task=offline.make_weights(self.alpha, self.beta, self.limits_w),
+            task=objective.make_weights(self.alpha, self.beta, self.limits_w),
         )
         return jax.tree.map(lambda x: x[None], s)
 
@@ -193,7 +196,7 @@ class Result(NamedTuple):
     run_dir: pathlib.Path
     config: RunConfig
     state: sa.ChainState  # leaves [1, C, ...]
-    report: offline.Report  # leaves [C]
+    report: objective.Report  # leaves [C]
     last_info: sa.EpochInfo  # the last epoch's telemetry, leaves [C]
     seconds: float  # wall time of the epochs run by this call, compiles included
     epochs_run: int  # epochs run by this call
@@ -201,12 +204,12 @@ class Result(NamedTuple):
     swaps: tuple[int, int] = (0, 0)  # replica-exchange swaps (proposed, accepted) in this call
 
 
-def make_engine(config: RunConfig) -> tuple[sa.Runner, Callable[..., offline.Report]]:
+def make_engine(config: RunConfig) -> tuple[sa.Runner, Callable[..., objective.Report]]:
     """The compiled settings × chains runner of ``config`` and the task's report function.
 
     One-parameter proposals on a one-hidden-layer network take the rank-1 path.
     """
-    problem = offline.make(config.task)
+    problem = objective.make(config.task)
     engine = config.engine
     fast = problem.incremental if engine.proposal_size == 1 else None
     return sa.make_runner(sa.make_kernel(engine, problem.energy, fast)), problem.report
@@ -332,7 +335,7 @@ def _epoch_of(state: sa.ChainState) -> int:
     return int(np.asarray(state.epoch)[0, 0])
 
 
-def _write_summary(path: pathlib.Path, state: sa.ChainState, report: offline.Report,
+def _write_summary(path: pathlib.Path, state: sa.ChainState, report: objective.Report,
                    last: sa.EpochInfo) -> None:
     state = host_state(state)
     cols = [np.arange(state.epoch.shape[1]), report.energy, report.error_equal, report.error_cm,
@@ -451,7 +454,7 @@ def load_controllers(run_dir: str | pathlib.Path, step: int | None = None) -> Co
 
     Example:
       >>> ctrl = load_controllers("runs/example")       # doctest: +SKIP
-      >>> postures = ctrl(offline.Task().postures())    # [1, C, 50, 20]
+      >>> postures = ctrl(objective.Task().postures())    # [1, C, 50, 20]
     """
     run_dir = pathlib.Path(run_dir)
     config = load_config(run_dir)

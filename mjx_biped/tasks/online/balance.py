@@ -62,9 +62,11 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from mjx_biped import kinematics, model, offline, sa
-from mjx_biped.mlp import MLP
-from mjx_biped.perturbation import Overrides, Perturbation
+from mjx_biped.robot import kinematics, model
+from mjx_biped.tasks.offline import objective
+from mjx_biped.engine import sa
+from mjx_biped.engine.mlp import MLP
+from mjx_biped.robot.perturbation import Overrides, Perturbation
 
 NET_JOINTS = ("right_hip_pitch", "right_hip_roll", "left_hip_pitch", "left_hip_roll",
               "left_knee", "right_knee", "left_shoulder_roll", "right_shoulder_roll")
@@ -115,7 +117,7 @@ class Settings(NamedTuple):
     """What may differ per robot (traced; leading robot axis when batched).
 
     Attributes:
-      sa: the SA settings; ``target_energy`` is Δe, ``task`` the ``offline.Weights`` (α, β, LimitsW).
+      sa: the SA settings; ``target_energy`` is Δe, ``task`` the ``objective.Weights`` (α, β, LimitsW).
       delta_c: Δc, the most a set-point moves per cycle (rad; paper: 0.00007).
       max_epochs: cap on SA epochs (the paper's "epochs") per control cycle;
         0 drives the motion with fixed networks: their outputs are always
@@ -142,7 +144,7 @@ class Task(NamedTuple):
     x: jax.Array  # [44] network inputs
     target: jax.Array  # [20] target posture, support ankles with Algorithm 5's offsets
     com_offset: jax.Array  # [2] single support: measured ground COM − kinematic COM of the present joints; else 0
-    weights: offline.Weights
+    weights: objective.Weights
 
 
 class Buffer(NamedTuple):

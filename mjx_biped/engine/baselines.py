@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mjx_biped import sa
+from mjx_biped.engine import sa
 
 # The evosax release this module is written against (its API changed a lot across versions).
 EVOSAX_VERSION = "0.3.2"

@@ -38,7 +38,6 @@ them), and, once all are done, ``curves.npz``, ``summary.csv``, the figures and
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import functools
@@ -49,7 +48,6 @@ import json
 import math
 import os
 import pathlib
-import sys
 import time
 import tomllib
 import types
@@ -59,7 +57,7 @@ from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
-from mjx_biped import training
+from mjx_biped.tasks.offline import training
 
 DEFAULT = training.RunConfig()
 FIELDS = typing.get_type_hints(training.RunConfig)
@@ -527,7 +525,7 @@ def _plan_digest(sweep: Sweep, groups) -> str:
 
 
 def _plots_file() -> str:
-    from mjx_biped import plots
+    from mjx_biped.viz import plots
 
     return plots.__file__
 
@@ -915,7 +913,7 @@ def _heatmap_panels(sweep: Sweep, settings: list[Setting]):
 
 def write_outputs(sweep: Sweep, groups, results: dict[str, dict]) -> None:
     """``curves.npz``, ``summary.csv``, the figures and ``REPORT.md`` (each written atomically), then ``done.json``."""
-    from mjx_biped import plots
+    from mjx_biped.viz import plots
 
     out = sweep.out
     settings = gather(sweep, groups, results)
@@ -943,70 +941,3 @@ def write_outputs(sweep: Sweep, groups, results: dict[str, dict]) -> None:
         outputs.append("heatmap.png")
     _write_text(out / "REPORT.md", report_md(sweep, settings, rows))
     _write_text(out / "done.json", json.dumps({"plan": _plan_digest(sweep, groups), "outputs": outputs}, indent=2))
-
-
-# ---------------------------------------------------------------- CLI
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line and exit 2, like every other bad input
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
-def parser() -> argparse.ArgumentParser:
-    p = _Parser(
-        prog=PROG,
-        description="Run a hyperparameter sweep of offline simulated-annealing training (Algorithm 2 on the "
-                    "Section 4.1 leg raise) described by a TOML file: settings x seeds run vmapped, packed into as "
-                    "few compiled programs as their static shapes allow. Writes summary.csv, curves.npz, figures "
-                    "and REPORT.md into the sweep's directory. A stopped sweep resumes where it stopped (finished "
-                    "groups are kept); a finished one does nothing.",
-        epilog="File keys: task, out, baseline, heatmap, thresholds, group_chains, description, [grid] (lists of "
-               "values), [[setting]] (label + fields), and any RunConfig field (t0, delta_t, temp_var, delta_epoch, "
-               "t_reheat, limits_w, limits_v, k, alpha, beta, greedy, block, hidden, chains = seeds per setting, "
-               "epochs, seed, target_energy, ...). See sweeps/*.toml and the module docstring. Bad input prints "
-               "one line and exits with code 2, writing nothing.")
-    p.add_argument("file", type=pathlib.Path, help="the sweep file, e.g. sweeps/schedules.toml")
-    p.add_argument("--out", type=pathlib.Path, default=None, help="sweep directory (default: the file's 'out')")
-    p.add_argument("--plan", action="store_true", help="print the settings and groups, run nothing")
-    p.add_argument("--max-groups", type=int, default=None, help="stop after computing this many groups")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    return p
-
-
-def plan_text(sweep: Sweep) -> str:
-    groups = plan(sweep)
-    lines = [f"sweep {sweep.name} -> {sweep.out}: {len(sweep.configs)} settings, {len(groups)} groups, "
-             f"{sum(proposals(sweep, g) for g in groups):,} proposals"]
-    for n, g in enumerate(groups, 1):
-        lines.append(f"group {n} ({g.id}): chains {g.static.chains}, epochs {g.static.epochs}, K {g.static.k}, "
-                     f"hidden {_show(g.static.hidden)}, block {_show(g.static.block)}: "
-                     + "; ".join(sweep.labels[i] for i in g.members))
-    return "\n".join(lines)
-
-
-def main(argv: list[str] | None = None) -> int:
-    ns = parser().parse_args(argv)
-    try:
-        sweep = load(ns.file)
-        if ns.out is not None:
-            sweep = dataclasses.replace(sweep, out=ns.out)
-        if ns.max_groups is not None and ns.max_groups < 0:
-            raise SweepError(f"--max-groups must be >= 0, got {ns.max_groups}")
-        if ns.plan:
-            print(plan_text(sweep))
-            return 0
-        from mjx_biped import devices
-
-        devices.use_cpu_cores()
-        outcome = run(sweep, progress=not ns.no_progress, max_groups=ns.max_groups, log=print)
-    except training.ConfigError as err:
-        print(f"{PROG}: error: {err}", file=sys.stderr)
-        return 2
-    if outcome.complete and not outcome.up_to_date:
-        print((outcome.out / "REPORT.md").read_text())
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -27,7 +27,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from mjx_biped.model import MODEL_PATH
+from mjx_biped.robot.model import MODEL_PATH
 
 LOADED_BODY = "right_radius"
 LOAD_SITE = "right_hand"

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_biped import model as biped_model
+from mjx_biped.robot import model as biped_model
 
 Entry = Union[float, jax.Array]
 Mat = tuple[tuple[Entry, Entry, Entry], ...]

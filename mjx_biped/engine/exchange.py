@@ -28,8 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_biped import sa
-from mjx_biped.schedule import temperature
+from mjx_biped.engine import sa
+from mjx_biped.engine.schedule import temperature
 
 # fold_in tag of the exchange key: uint32, above every epoch (int32), distinct from sa.PROBE_TAG and the init tag.
 EXCHANGE_TAG = 2 ** 32 - 3

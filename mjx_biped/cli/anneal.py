@@ -1,0 +1,148 @@
+"""Offline SA training of the paper's Section 4.1 task (Algorithms 1-2) from the shell.
+
+    python -m mjx_biped.anneal --chains 64
+    python -m mjx_biped.anneal --run-dir runs/a --epochs 600 --resume
+
+A thin CLI over ``mjx_biped.tasks.offline.training``: it parses, checks, runs, and prints a
+summary table.  Bad input prints one line to stderr and exits with code 2,
+changing nothing on disk.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+
+import numpy as np
+
+from mjx_biped.engine import devices, sa
+from mjx_biped.tasks.offline import objective, training
+from mjx_biped.runs import rundir
+from mjx_biped.cli.args import Parser, pair, widths
+from mjx_biped.runs.checkpoint import CheckpointError
+
+DEFAULTS = training.RunConfig()
+
+# Options that may differ when resuming: how far to go, and how often to report
+# and save (neither changes the result).
+RESUMABLE = {"epochs", "chunk_epochs", "checkpoint_every"}
+def parser() -> argparse.ArgumentParser:
+    d = DEFAULTS
+    p = Parser(
+        prog="python -m mjx_biped.anneal",
+        description="Offline simulated-annealing training (Algorithm 2) of the 20-input/20-output MLP "
+                    "on the paper's 50-posture frontal right-leg raise (Section 4.1). Energy (Eq. 3): "
+                    "alpha*error_equal + beta*error_cm. Chains run vmapped in one compiled program; "
+                    "checkpoints (orbax) and per-epoch metrics go to the run directory.",
+        epilog="Ranges take '=' when they start with a minus: --limits-v=-0.1,0.1. "
+               "Bad input prints one line and exits with code 2.")
+    g = p.add_argument_group("run")
+    g.add_argument("--chains", type=int, default=None, help=f"independent annealing chains (default {d.chains})")
+    g.add_argument("--epochs", type=int, default=None, help=f"epochs in total; on --resume, how far to continue (default {d.epochs})")
+    g.add_argument("--seed", type=int, default=None, help=f"root PRNG seed (default {d.seed})")
+    g.add_argument("--run-dir", type=pathlib.Path, default=None, help="run directory (default runs/anneal-<UTC time>)")
+    g.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its latest checkpoint")
+    g.add_argument("--overwrite", action="store_true", help="replace a non-empty --run-dir")
+    g.add_argument("--chunk-epochs", type=int, default=None, help=f"epochs per compiled chunk: progress-bar granularity (default {d.chunk_epochs})")
+    g.add_argument("--checkpoint-every", type=int, default=None, help=f"epochs between orbax checkpoints, saved at chunk ends (default {d.checkpoint_every})")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    h = p.add_argument_group("annealing (paper symbols; paper values are the defaults)")
+    h.add_argument("--T0", dest="t0", type=float, default=None, help=f"T, initial temperature (default {d.t0:g})")
+    h.add_argument("--delta-t", type=float, default=None, help=f"DeltaT, cooling factor in (0, 1], applied every TempVar epochs (default {d.delta_t})")
+    h.add_argument("--temp-var", type=int, default=None, help=f"TempVar, epochs between coolings (default {d.temp_var})")
+    h.add_argument("--delta-epoch", type=int, default=None, help=f"DeltaEpoch, epochs between reheats; 0 = never reheat (default {d.delta_epoch})")
+    h.add_argument("--reheat-T", dest="t_reheat", type=float, default=None, help="temperature a reheat restores (default: T0)")
+    h.add_argument("--limits-w", type=pair, default=None, help=f"LimitsW 'LOW,HIGH', initial weight range (default {','.join(map(str, d.limits_w))})")
+    h.add_argument("--limits-v", type=pair, default=None, help=f"LimitsV 'LOW,HIGH', range of one proposal step (default {','.join(map(str, d.limits_v))})")
+    h.add_argument("-K", dest="k", type=int, default=None, help=f"K, proposals per epoch (default {d.k})")
+    h.add_argument("--block", action="store_const", const=True, default=None, help="block proposal: perturb K distinct parameters at once (default: one)")
+    h.add_argument("--greedy", action="store_const", const=True, default=None, help="accept only improvements (T = 0): the paper's 'without SA' baseline")
+    h.add_argument("--alpha", type=float, default=None, help=f"alpha, weight of error_equal in Eq. 3 (default {d.alpha})")
+    h.add_argument("--beta", type=float, default=None, help=f"beta, weight of error_cm in Eq. 3 (default {d.beta})")
+    h.add_argument("--hidden", type=widths, default=None, help=f"hidden-layer widths, e.g. '20' or '32,32' (default {','.join(map(str, d.hidden))})")
+    h.add_argument("--target-energy", type=float, default=None, help=f"convergence threshold: a chain has converged at the first epoch its best energy is <= this (default {d.target_energy})")
+    b = p.add_argument_group("beyond the paper")
+    b.add_argument("--auto-T0", dest="t0_acceptance", type=float, default=None, metavar="SHARE",
+                   help="choose T0 so that this share (e.g. 0.8) of worse proposals is accepted at the start, "
+                        "measured on proposals sampled from each chain's initial parameters (overrides --T0)")
+    b.add_argument("--auto-T0-samples", dest="t0_samples", type=int, default=None, metavar="N",
+                   help=f"proposals sampled per chain for --auto-T0 (default {d.t0_samples})")
+    b.add_argument("--auto-T0-pilots", dest="t0_pilots", type=int, default=None, metavar="N",
+                   help="pilot epochs that refine the sampled T0 by T <- T*ln(acceptance)/ln(SHARE), each from "
+                        f"the initial parameters with random numbers of its own (default {d.t0_pilots}; 0: the sample alone)")
+    b.add_argument("--ladder-rungs", type=int, default=None, metavar="R",
+                   help="replica exchange: chains form ladders of R temperatures, chain c at rung c mod R "
+                        f"(default {d.ladder_rungs}: no ladder)")
+    b.add_argument("--ladder-top", type=float, default=None, metavar="RATIO",
+                   help=f"hottest rung's temperature over the coldest's, geometric spacing (default {d.ladder_top:g})")
+    b.add_argument("--exchange-every", type=int, default=None, metavar="N",
+                   help="epochs between replica-exchange swap rounds of neighbouring rungs (default 0: no swaps)")
+    return p
+
+
+def _config(ns: argparse.Namespace) -> tuple[training.RunConfig, pathlib.Path]:
+    return rundir.config_from_args(ns, training.RunConfig, training.load_config, RESUMABLE, training.flag, "anneal")
+
+
+def summary_table(result: training.Result) -> str:
+    """Best / median / worst chain by best energy, with the run's key figures."""
+    r, cfg = result.report, result.config
+    s = training.host_state(result.state)
+    order = np.argsort(r.energy)
+    picks = {"best": order[0], "median": order[len(order) // 2], "worst": order[-1]}
+    conv = s.converged_epoch[0]
+    rate = sa.acceptance_rate(s.worse_accepted[0], s.worse[0])
+    last_rate = sa.acceptance_rate(result.last_info.worse_accepted, result.last_info.worse)
+    mean = lambda x: f"{np.mean(x[np.isfinite(x)]):.1%}" if np.isfinite(x).any() else "n/a"
+    lines = [f"{'chain':>12} {'energy':>9} {'err_equal':>9} {'err_cm':>8} {'stable':>7} "
+             f"{'max exc(m)':>10} {'conv@':>6} {'acc_worse':>9}"]
+    for name, c in picks.items():
+        lines.append(f"{name + ' #' + str(c):>12} {r.energy[c]:9.5f} {r.error_equal[c]:9.5f} "
+                     f"{r.error_cm[c]:8.5f} {r.stable_share[c]:7.0%} {r.max_excursion[c]:+10.4f} "
+                     f"{(str(conv[c]) if conv[c] >= 0 else '-'):>6} {rate[c]:9.2f}")
+    n_conv = int(np.sum(conv >= 0))
+    conv_txt = (f"median epoch {int(np.median(conv[conv >= 0]))}" if n_conv else "none")
+    task = cfg.task
+    n_props = result.epochs_run * cfg.k * cfg.chains
+    evaluations = result.epochs_run * cfg.k
+    lines += [
+        "",
+        f"chains {cfg.chains}, epochs {int(s.epoch[0, 0])}, T0 {0 if cfg.greedy else result.t0:.4g}"
+        f"{' (greedy)' if cfg.greedy else ''}"
+        f"{f' (auto: {cfg.t0_acceptance:.0%} of sampled worse proposals accepted)' if cfg.t0_acceptance else ''}, DeltaT {cfg.delta_t}, TempVar {cfg.temp_var}, "
+        f"DeltaEpoch {cfg.delta_epoch or 'never'}, K {cfg.k}, LimitsV {list(cfg.limits_v)}",
+        f"all {task.n_postures} postures stable: {int(np.sum(r.stable_share >= 1.0))}/{cfg.chains} chains; "
+        f"median stable share {np.median(r.stable_share):.0%}",
+        f"converged (best energy <= {cfg.target_energy:g}): {n_conv}/{cfg.chains} chains, {conv_txt}",
+        f"worse moves accepted: {mean(rate)} over the run, {mean(last_rate)} in the last epoch",
+        *([f"replica exchange: ladders of {cfg.ladder_rungs} rungs (T x 1 .. x {cfg.ladder_top:g}), swap rounds every "
+           f"{cfg.exchange_every} epochs: {result.swaps[1]:,} of {result.swaps[0]:,} proposed swaps accepted in this call"]
+          if cfg.exchange_every else []),
+        f"this call: {n_props:,} proposals in {result.seconds:.1f} s "
+        f"({n_props / max(result.seconds, 1e-9):,.0f} proposals/s, compile and checkpoints included)",
+    ]
+    if len(task.hidden) == 1:  # Eq. 2 models one hidden layer of p neurons
+        cost = objective.cost_model(evaluations, task.mlp.sizes[0], task.n_postures, task.hidden[0])
+        lines.append(f"paper cost model (Eq. 2, ep = {evaluations:,} evaluations per chain): T_e = {cost:,} "
+                     f"operations per chain, {cost * cfg.chains / max(result.seconds, 1e-9) / 1e9:,.1f} G/s over all chains")
+    lines.append(f"run directory: {result.run_dir}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ns = parser().parse_args(argv)
+    devices.use_cpu_cores()
+    try:
+        config, run_dir = _config(ns)
+        result = training.train(config, run_dir, resume=ns.resume, overwrite=ns.overwrite,
+                                progress=not ns.no_progress)
+    except (training.ConfigError, CheckpointError) as err:
+        print(f"python -m mjx_biped.anneal: error: {err}", file=sys.stderr)
+        return 2
+    print(summary_table(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
