@@ -22,7 +22,7 @@ def cpu_cores() -> int:
 
 
 def use_cpu_cores(n: int | None = None) -> None:
-    """Sets ``XLA_FLAGS`` for ``n`` (default: all) single-threaded CPU devices.
+    """Asks JAX for ``n`` (default: all) single-threaded CPU devices (``jax_num_cpu_devices`` and ``XLA_FLAGS``).
 
     Call it before JAX runs its first computation.  If ``XLA_FLAGS`` already
     sets either flag, it is left alone: the environment wins, so
@@ -32,9 +32,11 @@ def use_cpu_cores(n: int | None = None) -> None:
     flags = os.environ.get("XLA_FLAGS", "")
     if DEVICE_FLAG in flags or THREAD_FLAG in flags:
         return
-    from jax._src import xla_bridge  # no public "are backends up?" query exists
+    import jax
 
-    if xla_bridge.backends_are_initialized():
+    try:
+        jax.config.update("jax_num_cpu_devices", n or cpu_cores())
+    except RuntimeError:  # raised once the backends are up: too late for either setting
         warnings.warn("JAX is already initialised: use_cpu_cores() has no effect", stacklevel=2)
         return
-    os.environ["XLA_FLAGS"] = f"{flags} {DEVICE_FLAG}={n or cpu_cores()} {THREAD_FLAG}=false".strip()
+    os.environ["XLA_FLAGS"] = f"{flags} {THREAD_FLAG}=false".strip()
