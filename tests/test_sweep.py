@@ -192,11 +192,11 @@ def test_missing_file_and_foreign_directory(capsys, tmp_path):
 def test_cli_process_exit_code_help_and_plan(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[grid]\nt0 = []\n")
-    p = subprocess.run([sys.executable, "-m", "mjx_biped.sweep.core", str(bad)], capture_output=True, text=True, timeout=120)
+    p = subprocess.run([sys.executable, "-m", "mjx_biped.sweep", str(bad)], capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "Traceback" not in p.stderr and "grid.t0" in p.stderr
-    p = subprocess.run([sys.executable, "-m", "mjx_biped.sweep.core", "--help"], capture_output=True, text=True, timeout=120)
+    p = subprocess.run([sys.executable, "-m", "mjx_biped.sweep", "--help"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0 and "TOML" in p.stdout and "--max-groups" in p.stdout
-    p = subprocess.run([sys.executable, "-m", "mjx_biped.sweep.core", str(tiny_file(tmp_path)), "--plan"],
+    p = subprocess.run([sys.executable, "-m", "mjx_biped.sweep", str(tiny_file(tmp_path)), "--plan"],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 0 and "7 settings, 4 groups" in p.stdout and not (tmp_path / "tiny").exists()
 

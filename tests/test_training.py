@@ -229,7 +229,7 @@ def test_resume_of_a_corrupt_checkpoint(capsys, tmp_path):
 
 
 def test_cli_process_exit_code_and_no_traceback(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "mjx_biped.cli.anneal", "--chains", "0", "--run-dir", str(tmp_path / "x")],
+    p = subprocess.run([sys.executable, "-m", "mjx_biped.anneal", "--chains", "0", "--run-dir", str(tmp_path / "x")],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "Traceback" not in p.stderr
     assert p.stderr.strip().splitlines()[-1].startswith("python -m mjx_biped.anneal: error:")

@@ -49,7 +49,7 @@ def write_run(run_dir, n=3, groups=("clean", "mass 4.189 kg")):
 
 def render_cli(*args):
     env = dict(os.environ, MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="osmesa")
-    return subprocess.run([sys.executable, "-m", "mjx_biped.viz.video", *map(str, args)],
+    return subprocess.run([sys.executable, "-m", "mjx_biped.video", *map(str, args)],
                           capture_output=True, text=True, env=env, timeout=120)
 
 
