@@ -8,7 +8,10 @@ import pytest
 from scipy import stats
 
 from mjx_biped.cli import sweep as sweep_cli
-from mjx_biped.sweep import core as sweep
+from mjx_biped import sweep
+from mjx_biped.sweep.cache import load_group
+from mjx_biped.sweep.report import OUTPUTS, gather, is_paper_schedule
+from mjx_biped.sweep.stats import censored_epochs, first_epoch_at_most, mann_whitney, median_interval
 
 # 7 settings of one static shape (4 chains, K = 10, 10 epochs), 2 per group: 4 groups,
 # the last padded, all one compiled program.
@@ -56,7 +59,7 @@ def full(tmp_path_factory):
 
 def test_outputs(full):
     out = full.out
-    for name in (*sweep.OUTPUTS, "heatmap.png", "done.json", "sweep.toml"):
+    for name in (*OUTPUTS, "heatmap.png", "done.json", "sweep.toml"):
         assert (out / name).is_file(), name
     for name in ("energy_by_epoch.png", "epochs_to_converge.png", "heatmap.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -76,11 +79,11 @@ def test_outputs(full):
 def test_convergence_epochs_from_the_curves_match_the_engine(full):
     """The engine's converged_epoch is the first epoch whose best energy is <= target_energy."""
     groups = sweep.plan(full)
-    results = {g.id: sweep._load_group(full, g) for g in groups}
-    for s in sweep.gather(full, groups, results):
-        from_curves = sweep.first_epoch_at_most(s.data["best_energy"], s.config.target_energy)
+    results = {g.id: load_group(full, g) for g in groups}
+    for s in gather(full, groups, results):
+        from_curves = first_epoch_at_most(s.data["best_energy"], s.config.target_energy)
         np.testing.assert_array_equal(from_curves, s.data["converged_epoch"])
-        loose = sweep.first_epoch_at_most(s.data["best_energy"], 1.0)  # every chain starts below 1
+        loose = first_epoch_at_most(s.data["best_energy"], 1.0)  # every chain starts below 1
         np.testing.assert_array_equal(loose, np.ones(4))
 
 
@@ -174,7 +177,7 @@ def test_bad_sweep_files_exit_2_with_one_line_naming_the_key(capsys, tmp_path, t
     path.write_text(f'out = "{tmp_path / "out"}"\n{text}\n')
     assert sweep_cli.main([str(path), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and needle in err and err.startswith(sweep.PROG), err
+    assert len(err.splitlines()) == 1 and needle in err and err.startswith(sweep_cli.PROG), err
     assert not (tmp_path / "out").exists()
 
 
@@ -192,11 +195,11 @@ def test_missing_file_and_foreign_directory(capsys, tmp_path):
 def test_cli_process_exit_code_help_and_plan(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[grid]\nt0 = []\n")
-    p = subprocess.run([sys.executable, "-m", "mjx_biped.sweep.core", str(bad)], capture_output=True, text=True, timeout=120)
+    p = subprocess.run([sys.executable, "-m", "mjx_biped.sweep", str(bad)], capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "Traceback" not in p.stderr and "grid.t0" in p.stderr
-    p = subprocess.run([sys.executable, "-m", "mjx_biped.sweep.core", "--help"], capture_output=True, text=True, timeout=120)
+    p = subprocess.run([sys.executable, "-m", "mjx_biped.sweep", "--help"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0 and "TOML" in p.stdout and "--max-groups" in p.stdout
-    p = subprocess.run([sys.executable, "-m", "mjx_biped.sweep.core", str(tiny_file(tmp_path)), "--plan"],
+    p = subprocess.run([sys.executable, "-m", "mjx_biped.sweep", str(tiny_file(tmp_path)), "--plan"],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 0 and "7 settings, 4 groups" in p.stdout and not (tmp_path / "tiny").exists()
 
@@ -204,7 +207,7 @@ def test_cli_process_exit_code_help_and_plan(tmp_path):
 def test_shipped_sweep_files_parse():
     paper, schedules = sweep.load("sweeps/paper.toml"), sweep.load("sweeps/schedules.toml")
     assert min(c.chains for c in paper.configs) >= 64 and min(c.chains for c in schedules.configs) >= 16
-    assert sweep.is_paper_schedule(paper.configs[0]) and paper.configs[paper.baseline].greedy
+    assert is_paper_schedule(paper.configs[0]) and paper.configs[paper.baseline].greedy
     t0s = {c.t0 for c in schedules.configs if not c.greedy}
     assert max(t0s) == 1000 and min(t0s) < 1e-3 and any(c.greedy for c in schedules.configs)
     assert {c.delta_epoch for c in schedules.configs} >= {0, 100}
@@ -213,19 +216,19 @@ def test_shipped_sweep_files_parse():
 
 
 def test_mann_whitney_and_effect_sizes():
-    t = sweep.mann_whitney([1, 2, 3, 4], [5, 6, 7, 8])
+    t = mann_whitney([1, 2, 3, 4], [5, 6, 7, 8])
     assert (t.u, t.less, t.rank_biserial) == (0.0, 1.0, 1.0)
     assert t.p == pytest.approx(stats.mannwhitneyu([1, 2, 3, 4], [5, 6, 7, 8]).pvalue)
-    t = sweep.mann_whitney([3, 11, 11], [1, 11, 11])  # ties count 1/2
+    t = mann_whitney([3, 11, 11], [1, 11, 11])  # ties count 1/2
     assert t.less == pytest.approx((2 + 0.5 * 4) / 9)  # a < b in 2 of the 9 pairs, 4 ties
     assert t.rank_biserial == pytest.approx(2 * t.less - 1)
-    t = sweep.mann_whitney([11, 11], [11, 11])
+    t = mann_whitney([11, 11], [11, 11])
     assert np.isnan(t.p) and t.less == 0.5
 
 
 def test_censoring_and_the_bootstrap_interval():
-    np.testing.assert_array_equal(sweep.censored_epochs(np.array([3, -1, 0]), 10), [3, 11, 0])
+    np.testing.assert_array_equal(censored_epochs(np.array([3, -1, 0]), 10), [3, 11, 0])
     x = np.arange(1, 42, dtype=float)
-    lo, hi = sweep.median_interval(x)
-    assert lo < np.median(x) < hi and (lo, hi) == sweep.median_interval(x)
-    assert sweep.median_interval(np.full(9, 11.0)) == (11.0, 11.0)
+    lo, hi = median_interval(x)
+    assert lo < np.median(x) < hi and (lo, hi) == median_interval(x)
+    assert median_interval(np.full(9, 11.0)) == (11.0, 11.0)

@@ -7,9 +7,13 @@ import dataclasses
 import pathlib
 import sys
 
-from mjx_biped.tasks.offline import training
 from mjx_biped.cli.args import Parser
-from mjx_biped.sweep.core import PROG, Sweep, SweepError, _show, load, plan, proposals, run
+from mjx_biped.sweep.execute import run
+from mjx_biped.sweep.grouping import plan, proposals
+from mjx_biped.sweep.spec import Sweep, SweepError, load, show
+from mjx_biped.tasks.offline import training
+
+PROG = "python -m mjx_biped.sweep"
 
 
 def parser() -> argparse.ArgumentParser:
@@ -23,8 +27,8 @@ def parser() -> argparse.ArgumentParser:
         epilog="File keys: task, out, baseline, heatmap, thresholds, group_chains, description, [grid] (lists of "
                "values), [[setting]] (label + fields), and any RunConfig field (t0, delta_t, temp_var, delta_epoch, "
                "t_reheat, limits_w, limits_v, k, alpha, beta, greedy, block, hidden, chains = seeds per setting, "
-               "epochs, seed, target_energy, ...). See sweeps/*.toml and the module docstring. Bad input prints "
-               "one line and exits with code 2, writing nothing.")
+               "epochs, seed, target_energy, ...). See sweeps/*.toml and the docstring of mjx_biped.sweep.spec. "
+               "Bad input prints one line and exits with code 2, writing nothing.")
     p.add_argument("file", type=pathlib.Path, help="the sweep file, e.g. sweeps/schedules.toml")
     p.add_argument("--out", type=pathlib.Path, default=None, help="sweep directory (default: the file's 'out')")
     p.add_argument("--plan", action="store_true", help="print the settings and groups, run nothing")
@@ -39,7 +43,7 @@ def plan_text(sweep: Sweep) -> str:
              f"{sum(proposals(sweep, g) for g in groups):,} proposals"]
     for n, g in enumerate(groups, 1):
         lines.append(f"group {n} ({g.id}): chains {g.static.chains}, epochs {g.static.epochs}, K {g.static.k}, "
-                     f"hidden {_show(g.static.hidden)}, block {_show(g.static.block)}: "
+                     f"hidden {show(g.static.hidden)}, block {show(g.static.block)}: "
                      + "; ".join(sweep.labels[i] for i in g.members))
     return "\n".join(lines)
 

@@ -1,0 +1,150 @@
+"""Running a sweep: each group as one compiled program, finished groups cached, then the outputs.
+
+Groups run one after another (``grouping.plan``); each finished group is
+saved in ``groups/`` (``cache``), so a stopped sweep resumes where it stopped,
+and a finished one whose ``done.json`` is current does nothing.
+"""
+
+from __future__ import annotations
+
+import functools
+import pathlib
+import time
+from typing import Callable, NamedTuple
+
+import numpy as np
+
+from mjx_biped.sweep import cache
+from mjx_biped.sweep.grouping import Group, plan, proposals, run_configs
+from mjx_biped.sweep.report import OUTPUTS, write_outputs
+from mjx_biped.sweep.spec import Sweep
+from mjx_biped.tasks.offline import training
+
+
+@functools.cache
+def _engine(static: training.RunConfig):
+    """The compiled runner and batched report of a static shape (built once per process)."""
+    import jax
+
+    runner, report_fn = training.make_engine(static)
+    return runner, jax.jit(jax.vmap(jax.vmap(report_fn, (0, None)), (0, 0)))
+
+
+def _counts_dtype(k: int):
+    """The smallest dtype that holds a count of up to K proposals per epoch."""
+    return np.uint8 if k < 2 ** 8 else np.uint16 if k < 2 ** 16 else np.int32
+
+
+def run_group(sweep: Sweep, group: Group, on_chunk: Callable[[int], None] = lambda n: None) -> dict[str, np.ndarray]:
+    """Runs one group to the end; returns its arrays (settings first, ``[S, ...]``).
+
+    Each member's settings and state are made from its own ``RunConfig``
+    (seed = ``run_seed``), exactly as a single run makes them
+    (``training.start``: it resolves an automatic T0); then all are stacked
+    along S and run in chunks of ``chunk_epochs`` (ending at each
+    replica-exchange round, where the config has one, as ``training.train``
+    does).  ``on_chunk(proposals)`` is called after each chunk (the progress bar).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    members = group.members + group.members[-1:] * (group.slots - len(group.members))
+    runs = run_configs(sweep, members)
+    runner, report = _engine(group.static)
+    stack = lambda trees: jax.tree.map(lambda *xs: jnp.concatenate(xs, 0), *trees)
+    settings, state = (stack(parts) for parts in zip(*(training.start(c, runner) for c in runs)))
+    static = group.static
+    swap = training.make_exchange(static)
+    infos, epoch = [], 0
+    while epoch < static.epochs:
+        n = min(static.chunk_epochs - epoch % static.chunk_epochs, static.epochs - epoch)
+        if swap is not None:
+            n = min(n, static.exchange_every - epoch % static.exchange_every)
+        state, info = runner.run(state, settings, n_epochs=n)
+        infos.append(jax.tree.map(np.asarray, info))  # leaves [n, S, C]
+        epoch += n
+        if swap is not None and epoch % static.exchange_every == 0:
+            state = swap(state, settings)[0]
+        on_chunk(n * len(runs) * static.chains * static.k)
+    real = len(group.members)
+    info = jax.tree.map(lambda *xs: np.moveaxis(np.concatenate(xs, 0), 0, 1)[:real], *infos)  # [S, E, C]
+    rep = jax.tree.map(lambda x: np.asarray(x)[:real], report(state.best_params, settings.task))
+    final = jax.tree.map(lambda x: x[:real], training.host_state(state))
+    counts = _counts_dtype(static.k)
+    return {
+        "members": np.array(cache.members_json(sweep, group)),
+        "energy": info.energy.astype(np.float32), "best_energy": info.best_energy.astype(np.float32),
+        "worse": info.worse.astype(counts), "worse_accepted": info.worse_accepted.astype(counts),
+        "temperature": info.temperature[:, :, 0].astype(np.float32),
+        "converged_epoch": final.converged_epoch.astype(np.int32),
+        **{f"final_{k}": np.asarray(v, np.float32) for k, v in rep._asdict().items()},
+    }
+
+
+class Outcome(NamedTuple):
+    """What ``run`` did.
+
+    Attributes:
+      out: the sweep directory.
+      groups: groups in the plan.
+      computed: groups computed by this call.
+      complete: all groups are done and the outputs written.
+      up_to_date: nothing was computed or written (the outputs were current).
+      seconds: wall time of this call.
+    """
+
+    out: pathlib.Path
+    groups: int
+    computed: int
+    complete: bool
+    up_to_date: bool
+    seconds: float
+
+
+def run(sweep: Sweep, progress: bool = True, max_groups: int | None = None,
+        log: Callable[[str], None] = lambda s: None) -> Outcome:
+    """Runs (or resumes) a sweep into ``sweep.out`` and writes its outputs.
+
+    Finished groups (``groups/<id>.npz``) are loaded, not recomputed; if every
+    group is done and ``done.json`` matches the plan, nothing is done at all.
+
+    Args:
+      sweep: from ``load``/``parse``.
+      progress: a tqdm bar over all the sweep's proposals.
+      max_groups: stop after computing this many groups (outputs are written
+        only once every group is done); None: run to the end.
+      log: receives one-line progress messages.
+    """
+    from tqdm.auto import tqdm
+
+    t_start = time.perf_counter()
+    groups = plan(sweep)
+    if cache.is_current(sweep, groups):
+        log(f"sweep {sweep.name}: all {len(groups)} groups done and the outputs are up to date in {sweep.out}; nothing to do")
+        return Outcome(out=sweep.out, groups=len(groups), computed=0, complete=True, up_to_date=True,
+                       seconds=time.perf_counter() - t_start)
+    cache.prepare_dir(sweep)
+    results = {g.id: cache.load_group(sweep, g) for g in groups}
+    todo = [g for g in groups if results[g.id] is None]
+    shapes = len({g.static for g in groups})
+    log(f"sweep {sweep.name}: {len(sweep.configs)} settings in {len(groups)} groups ({shapes} compiled "
+        f"shape{'s' * (shapes > 1)}); {len(groups) - len(todo)} done, {len(todo)} to run -> {sweep.out}")
+    computed = 0
+    with tqdm(total=sum(proposals(sweep, g) for g in groups), disable=not progress, unit="prop",
+              unit_scale=True, desc=f"sweep {sweep.name}", dynamic_ncols=True,
+              initial=sum(proposals(sweep, g) for g in groups if results[g.id] is not None)) as bar:
+        for g in todo:
+            if max_groups is not None and computed >= max_groups:
+                log(f"sweep {sweep.name}: stopped after {computed} groups (max_groups); run again to resume")
+                return Outcome(out=sweep.out, groups=len(groups), computed=computed, complete=False, up_to_date=False,
+                               seconds=time.perf_counter() - t_start)
+            bar.set_postfix(group=f"{groups.index(g) + 1}/{len(groups)}", settings=len(g.members))
+            data = run_group(sweep, g, bar.update)
+            cache.save_group(sweep, g, data)
+            results[g.id] = data
+            computed += 1
+    cache.mark_done(sweep, groups, write_outputs(sweep, groups, results))
+    log(f"sweep {sweep.name}: wrote {', '.join(OUTPUTS)} to {sweep.out} ({computed} groups computed, "
+        f"{time.perf_counter() - t_start:.0f} s)")
+    return Outcome(out=sweep.out, groups=len(groups), computed=computed, complete=True, up_to_date=False,
+                   seconds=time.perf_counter() - t_start)

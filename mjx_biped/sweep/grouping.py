@@ -1,0 +1,66 @@
+"""The plan of a sweep: its settings packed into groups by static shape.
+
+Settings that share their static shapes (network, K, proposal kind, chains,
+epochs, chunk length) are packed along the engine's settings axis S and run
+as one compiled program, in groups of at most ``group_chains`` chains, one
+group after another (the engine is fastest at ~32 chains per device).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+from mjx_biped.sweep.spec import DEFAULT, DYNAMIC, Sweep, digest, run_seed
+from mjx_biped.tasks.offline import training
+
+
+def static_config(config: training.RunConfig) -> training.RunConfig:
+    """``config`` with its traced fields at their defaults: what fixes the compiled program."""
+    return dataclasses.replace(config, **{k: getattr(DEFAULT, k) for k in DYNAMIC})
+
+
+class Group(NamedTuple):
+    """Settings packed along S into one call of one compiled program.
+
+    Attributes:
+      id: a hash of the group's configurations (the name of its result file).
+      static: the shared static configuration.
+      members: indices of its settings in ``Sweep.configs``.
+      slots: its settings axis S; a last, smaller group is padded with copies
+        of its last member (results dropped) so that it reuses the program.
+    """
+
+    id: str
+    static: training.RunConfig
+    members: tuple[int, ...]
+    slots: int
+
+
+def run_configs(sweep: Sweep, members) -> list[training.RunConfig]:
+    """The configurations the members actually run: their seed replaced by ``run_seed``."""
+    return [dataclasses.replace(sweep.configs[i], seed=run_seed(sweep.configs[i])) for i in members]
+
+
+def plan(sweep: Sweep) -> tuple[Group, ...]:
+    """Groups the settings: same static shapes together, in file order, at most ``group_chains`` chains each.
+
+    Settings of one static shape are split into groups of one size S (the last
+    one padded up to it), so that they all share one compiled program.
+    """
+    by_shape: dict[training.RunConfig, list[int]] = {}
+    for i, config in enumerate(sweep.configs):
+        by_shape.setdefault(static_config(config), []).append(i)
+    groups = []
+    for static, members in by_shape.items():
+        size = min(len(members), max(1, sweep.group_chains // static.chains))
+        for start in range(0, len(members), size):
+            chunk = tuple(members[start:start + size])
+            ident = {"slots": size, "members": [dataclasses.asdict(c) for c in run_configs(sweep, chunk)]}
+            groups.append(Group(id=digest(ident), static=static, members=chunk, slots=size))
+    return tuple(groups)
+
+
+def proposals(sweep: Sweep, group: Group) -> int:
+    """Proposals a group evaluates: settings (with padding) × chains × epochs × K."""
+    return group.slots * group.static.chains * group.static.epochs * group.static.k
