@@ -1,5 +1,6 @@
 """Sweeps: sweep files, grouping by static shape, packing-independent results, resume, statistics, CLI errors."""
 
+import pathlib
 import subprocess
 import sys
 
@@ -9,6 +10,7 @@ from scipy import stats
 
 from mjx_biped.cli import sweep as sweep_cli
 from mjx_biped import sweep
+from mjx_biped.sweep import cache
 from mjx_biped.sweep.cache import load_group
 from mjx_biped.sweep.report import OUTPUTS, gather, is_paper_schedule
 from mjx_biped.sweep.stats import censored_epochs, first_epoch_at_most, mann_whitney, median_interval
@@ -103,6 +105,20 @@ def test_stopped_after_the_first_group_and_resumed_gives_the_same_table(full, tm
     third = sweep.run(sw, progress=False)
     assert (third.computed, third.up_to_date) == (0, True)
     assert {p.name: p.stat().st_mtime_ns for p in sw.out.iterdir()} == stamps
+
+
+def test_done_json_covers_every_module_of_the_package_and_the_plots(full, monkeypatch, tmp_path):
+    """An edit of any sweep module or of viz/plots.py makes the outputs stale."""
+    files = cache._code_files()
+    package = {p.name for p in pathlib.Path(cache.__file__).parent.glob("*.py")}
+    assert {p.name for p in files} == package | {"plots.py"}
+    assert package >= {"__init__.py", "spec.py", "grouping.py", "cache.py", "execute.py", "stats.py", "report.py"}
+    groups = sweep.plan(full)
+    assert cache.is_current(full, groups)
+    edited = tmp_path / "plots.py"
+    edited.write_bytes(files[-1].read_bytes() + b"\n")
+    monkeypatch.setattr(cache, "_code_files", lambda: [*files[:-1], edited])
+    assert not cache.is_current(full, groups)
 
 
 def test_a_setting_does_not_depend_on_its_group(full, tmp_path):
