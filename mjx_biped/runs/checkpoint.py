@@ -1,7 +1,11 @@
-"""Orbax checkpoints of the whole engine state.
+"""Orbax checkpoints of a whole run state, keyed by the state's path names.
 
-States are NamedTuples of arrays with a typed PRNG key among them; on disk the
-key is stored as ``jax.random.key_data`` and rewrapped on restore.  Restores
+A state is any pytree of arrays (NamedTuples, dicts, MJX ``Data``).  On disk it
+is one flat mapping from each leaf's key path (``jax.tree_util.keystr`` with
+``/``: ``params``, ``robots/chain/params``, ``robots/data/qpos``) to its array,
+so a checkpoint reads by name, not by leaf order.  Typed PRNG keys are stored
+as ``jax.random.key_data`` and rewrapped on restore; empty arrays (orbax
+refuses them) are left out and restored as zeros of their shape.  Restores
 take an explicit target of NumPy arrays (shapes and dtypes from
 ``jax.eval_shape``), so a checkpoint written on one device count restores on
 another, and a shape mismatch is an error rather than a silent reshape.
@@ -21,23 +25,30 @@ class CheckpointError(ValueError):
     """A checkpoint is missing, unreadable, or does not fit the expected state."""
 
 
-def _is_key(x) -> bool:
-    return isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+def _is_key_dtype(dtype) -> bool:
+    return jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key)
 
 
-def to_disk(state: Any) -> Any:
-    """Typed PRNG keys → their raw ``key_data`` (uint32)."""
-    return jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, state)
+def _disk_leaf(x):
+    """A leaf as stored: a typed key (or its abstract shape) as its raw ``key_data``."""
+    if not _is_key_dtype(x.dtype):
+        return x
+    return jax.eval_shape(jax.random.key_data, x) if isinstance(x, jax.ShapeDtypeStruct) else jax.random.key_data(x)
 
 
-def _abstract_disk(x):
-    if isinstance(x, jax.ShapeDtypeStruct) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
-        return jax.eval_shape(jax.random.key_data, x)
-    return x
+def named_leaves(tree: Any) -> dict[str, Any]:
+    """``{path name: leaf}`` of a pytree, in leaf order (``a/b/0`` for ``tree.a.b[0]``)."""
+    return {jax.tree_util.keystr(path, simple=True, separator="/"): x
+            for path, x in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+def to_disk(state: Any) -> dict[str, Any]:
+    """The checkpoint of ``state``: its non-empty leaves by path name, typed keys as ``key_data``."""
+    return {name: _disk_leaf(x) for name, x in named_leaves(state).items() if np.prod(np.shape(x)) > 0}
 
 
 class Checkpoints:
-    """A directory of orbax checkpoints, one per saved epoch.
+    """A directory of orbax checkpoints, one per saved step.
 
     Args:
       directory: where the checkpoints live.
@@ -66,7 +77,7 @@ class Checkpoints:
 
         Args:
           abstract_state: the state's ``jax.eval_shape``; typed keys in it are
-            rewrapped after loading.
+            rewrapped after loading, empty leaves come back as zeros.
           step: which checkpoint.
 
         Raises:
@@ -76,21 +87,24 @@ class Checkpoints:
         step = self.latest_step() if step is None else step
         if step is None:
             raise CheckpointError(f"no checkpoint in {self.directory}")
-        disk = jax.tree.map(_abstract_disk, abstract_state)
-        target = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), disk)
+        disk = to_disk(abstract_state)
+        target = {name: np.zeros(x.shape, x.dtype) for name, x in disk.items()}
         try:
             loaded = self._manager.restore(step, args=ocp.args.StandardRestore(target))
         except Exception as err:  # orbax raises many types for damaged files
             first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
             raise CheckpointError(f"checkpoint {step} in {self.directory} is unreadable: {first[:300]}") from None
-        for want, got in zip(jax.tree.leaves(disk), jax.tree.leaves(loaded)):
-            if tuple(want.shape) != tuple(np.shape(got)) or np.dtype(want.dtype) != np.asarray(got).dtype:
+        for name, want in disk.items():
+            if name not in loaded:
+                raise CheckpointError(f"checkpoint {step} in {self.directory} has no array {name}: "
+                                      "it was made with a different configuration")
+            got = np.asarray(loaded[name])
+            if tuple(want.shape) != got.shape or np.dtype(want.dtype) != got.dtype:
                 raise CheckpointError(
-                    f"checkpoint {step} in {self.directory} holds an array of shape {np.shape(got)}, "
+                    f"checkpoint {step} in {self.directory} holds an array of shape {got.shape} at {name}, "
                     f"expected {tuple(want.shape)}: it was made with a different configuration")
-        return jax.tree.map(
-            lambda a, x: jax.random.wrap_key_data(x) if jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key)
-            else jax.numpy.asarray(x), abstract_state, loaded)
+        leaves = [_restored(loaded.get(name), x) for name, x in named_leaves(abstract_state).items()]
+        return jax.tree.unflatten(jax.tree.structure(abstract_state), leaves)
 
     def close(self) -> None:
         self._manager.wait_until_finished()
@@ -101,3 +115,10 @@ class Checkpoints:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _restored(loaded, abstract: jax.ShapeDtypeStruct) -> jax.Array:
+    """A loaded leaf as ``abstract`` has it: typed keys rewrapped, a left-out empty leaf as zeros."""
+    if loaded is None:
+        return jax.numpy.zeros(abstract.shape, abstract.dtype)
+    return jax.random.wrap_key_data(loaded) if _is_key_dtype(abstract.dtype) else jax.numpy.asarray(loaded)

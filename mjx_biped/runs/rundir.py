@@ -1,19 +1,31 @@
-"""Run directories, shared by offline and online runs: a JSON config, and the overwrite rule.
+"""Run directories, shared by offline and online runs: config, overwrite rule, checkpoints, logs.
 
-A run directory holds ``config.json`` (a frozen dataclass as JSON) and what the
-run writes.  ``prepare`` refuses a non-empty directory unless asked to
-overwrite, and overwrites only a run directory (one holding ``config.json``):
-a mistyped path never deletes data.
+A run directory (``RunDir``) holds ``config.json`` (a frozen dataclass as
+JSON), ``checkpoints/`` (``Checkpoints``: the whole state at chunk boundaries)
+and the logs a run appends to between checkpoints (``CsvLog``: a table with a
+header, one row per step; ``NpzLog``: one ``.npz`` per chunk).  ``prepare``
+refuses a non-empty directory unless asked to overwrite, and overwrites only a
+run directory (one holding ``config.json``): a mistyped path never deletes
+data.  On resume every log is rewound to the restored checkpoint's step (what
+was written after it is dropped), after every check has passed.  Whole files
+are written atomically (``atomic_write``).
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import dataclasses
 import datetime
 import json
+import os
 import pathlib
 import shutil
+from typing import Callable, Iterable, Protocol, Sequence
+
+import numpy as np
+
+from mjx_biped.runs.checkpoint import Checkpoints
 
 
 class ConfigError(ValueError):
@@ -88,3 +100,147 @@ def config_from_args(ns: argparse.Namespace, cls, load, resumable: set[str], fla
         return dataclasses.replace(stored, **{k: v for k, v in given.items() if k in resumable}), ns.run_dir
     stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%d-%H%M%S")
     return cls(**given), ns.run_dir or pathlib.Path("runs") / f"{prefix}-{stamp}"
+
+
+def atomic_write(path: pathlib.Path, write: Callable[[pathlib.Path], None]) -> None:
+    """``write(tmp)`` then ``os.replace(tmp, path)``: a reader sees the old file or the new, never half.
+
+    The temporary file lies in ``path``'s directory (so the replace is atomic)
+    and keeps its suffix, so writers that infer the format from it (numpy,
+    matplotlib) behave as for ``path``.
+    """
+    path = pathlib.Path(path)
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_text(path: pathlib.Path, text: str) -> None:
+    """Writes ``text`` to ``path`` atomically."""
+    atomic_write(path, lambda tmp: tmp.write_text(text))
+
+
+def write_csv(path: pathlib.Path, header: Sequence[str], rows: Iterable[Sequence]) -> None:
+    """Writes a CSV table with a header atomically."""
+    def write(tmp: pathlib.Path) -> None:
+        with open(tmp, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(header)
+            w.writerows(rows)
+    atomic_write(path, write)
+
+
+class Log(Protocol):
+    """What a run appends to between checkpoints, keyed by step."""
+
+    def create(self) -> None:
+        """Starts the log of a fresh run."""
+
+    def rewind(self, step: int) -> Callable[[], None]:
+        """Checks that the log can go back to ``step`` (``ConfigError`` if not) and returns the change
+        that drops what was written after it; nothing is changed before that is called."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CsvLog:
+    """An append-only CSV table with a header whose first column is the step of the row (1, 2, ...)."""
+
+    path: pathlib.Path
+    header: tuple[str, ...]
+
+    def create(self) -> None:
+        write_csv(self.path, self.header, [])
+
+    def append(self, rows: Iterable[Sequence]) -> None:
+        with open(self.path, "a", newline="") as f:
+            csv.writer(f).writerows(rows)
+
+    def rewind(self, step: int) -> Callable[[], None]:
+        """The rows up to ``step`` stay (later ones were written after the checkpoint)."""
+        try:
+            with open(self.path, newline="") as f:
+                rows = list(csv.reader(f))
+            if not rows or tuple(rows[0]) != self.header:
+                raise ValueError("its header is not " + ",".join(self.header))
+            kept = [r for r in rows[1:] if int(r[0]) <= step]
+        except (OSError, ValueError, IndexError) as err:
+            raise ConfigError(f"{self.path} is missing or damaged ({err}): cannot resume") from None
+        return lambda: write_csv(self.path, self.header, kept)
+
+
+@dataclasses.dataclass(frozen=True)
+class NpzLog:
+    """A directory of ``.npz`` files, one per chunk, named by the chunk's first step (zero-padded)."""
+
+    directory: pathlib.Path
+
+    def create(self) -> None:
+        self.directory.mkdir()
+
+    def parts(self) -> list[pathlib.Path]:
+        """The chunks' files in step order."""
+        return sorted(p for p in self.directory.glob("*.npz") if p.stem.isdigit())
+
+    def write(self, step: int, arrays: dict[str, np.ndarray]) -> None:
+        atomic_write(self.directory / f"{step:09d}.npz", lambda tmp: np.savez(tmp, **arrays))
+
+    def read(self) -> dict[str, np.ndarray]:
+        """Every field's chunks concatenated along the first axis (``{}`` for no chunks)."""
+        parts = [dict(np.load(p)) for p in self.parts()]
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else {}
+
+    def rewind(self, step: int) -> Callable[[], None]:
+        """The chunks that start before ``step`` stay (later ones were written after the checkpoint)."""
+        late = [p for p in self.parts() if int(p.stem) >= step]
+
+        def drop() -> None:
+            for p in late:
+                p.unlink()
+        return drop
+
+
+@dataclasses.dataclass(frozen=True)
+class RunDir:
+    """A run directory: its config, checkpoints and logs.
+
+    Attributes:
+      path: the directory.
+      logs: what the run appends to between checkpoints (rewound on resume).
+    """
+
+    path: pathlib.Path
+    logs: tuple[Log, ...] = ()
+
+    def __truediv__(self, name: str) -> pathlib.Path:
+        return self.path / name
+
+    def checkpoints(self, create: bool = True) -> Checkpoints:
+        """The run's checkpoints; ``create=False`` (for reading) refuses a run without any."""
+        return Checkpoints(self.path / "checkpoints", create=create)
+
+    def read_config(self, cls):
+        """The config (of dataclass ``cls``) the run was made with."""
+        return load_config(self.path, cls)
+
+    def write_config(self, config: JsonConfig) -> None:
+        write_text(self.path / "config.json", config.to_json())
+
+    def create(self, config: JsonConfig, overwrite: bool) -> None:
+        """A fresh run: ``prepare``'s overwrite rule, then the config and empty logs."""
+        prepare(self.path, overwrite)
+        for log in self.logs:
+            log.create()
+        self.write_config(config)
+
+    def resume(self, config: JsonConfig, step: int, total: int, unit: str, total_flag: str) -> None:
+        """Continues a run restored at ``step``: refuses one past ``total``, rewinds every log to ``step``
+        and writes ``config`` (the resumable fields may have changed), only once every check has passed."""
+        if step > total:
+            raise ConfigError(f"the run is already at {unit} {step}, past {total_flag} {total}")
+        rewinds = [log.rewind(step) for log in self.logs]
+        self.write_config(config)
+        for rewind in rewinds:
+            rewind()

@@ -11,12 +11,11 @@ the result: a resumed run ends bit-identical to an uninterrupted one.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import math
 import pathlib
 import time
-from typing import Callable, NamedTuple
+from typing import Callable, Iterator, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -25,7 +24,7 @@ import numpy as np
 from mjx_biped.engine import exchange, sa
 from mjx_biped.tasks.offline import objective
 from mjx_biped.viz import plots
-from mjx_biped.runs import rundir
+from mjx_biped.runs import loop, rundir
 from mjx_biped.runs.checkpoint import Checkpoints, CheckpointError
 from mjx_biped.engine.mlp import MLP
 from mjx_biped.runs.rundir import ConfigError, JsonConfig
@@ -288,12 +287,10 @@ def abstract_state(config: RunConfig, runner: sa.Runner | None = None) -> sa.Cha
     return jax.eval_shape(lambda: init_state(config, runner, config.settings()))
 
 
-def prepare_run_dir(run_dir: pathlib.Path, config: RunConfig, overwrite: bool) -> None:
-    """Creates a fresh run directory (``rundir.prepare``'s overwrite rule) with its config and metrics header."""
-    rundir.prepare(run_dir, overwrite)
-    (run_dir / "config.json").write_text(config.to_json())
-    with open(run_dir / "metrics.csv", "w", newline="") as f:
-        csv.writer(f).writerow(METRIC_FIELDS)
+def run_directory(run_dir: str | pathlib.Path) -> rundir.RunDir:
+    """An offline run directory: ``config.json``, ``checkpoints/`` and the ``metrics.csv`` log."""
+    path = pathlib.Path(run_dir)
+    return rundir.RunDir(path, logs=(rundir.CsvLog(path / "metrics.csv", METRIC_FIELDS),))
 
 
 def load_config(run_dir: pathlib.Path) -> RunConfig:
@@ -301,29 +298,51 @@ def load_config(run_dir: pathlib.Path) -> RunConfig:
     return rundir.load_config(run_dir, RunConfig)
 
 
-def _metrics_up_to(path: pathlib.Path, epoch: int) -> list[list[str]]:
-    """The rows of ``metrics.csv`` up to ``epoch`` (later ones were written after the checkpoint)."""
-    try:
-        with open(path, newline="") as f:
-            rows = list(csv.reader(f))
-        if not rows or tuple(rows[0]) != METRIC_FIELDS:
-            raise ValueError("its header is not " + ",".join(METRIC_FIELDS))
-        return [rows[0]] + [r for r in rows[1:] if int(r[0]) <= epoch]
-    except (OSError, ValueError, IndexError) as err:
-        raise ConfigError(f"{path} is missing or damaged ({err}): cannot resume") from None
+def metric_rows(info: sa.EpochInfo, first_epoch: int) -> Iterator[list]:
+    """The ``metrics.csv`` rows of a chunk that started after ``first_epoch``: one per epoch and chain."""
+    n_epochs, _, n_chains = info.energy.shape  # leaves [E, 1, C]
+    for e in range(n_epochs):
+        for c in range(n_chains):
+            yield [first_epoch + e + 1, c, f"{info.temperature[e, 0, c]:.6g}",
+                   f"{info.energy[e, 0, c]:.7g}", f"{info.best_energy[e, 0, c]:.7g}",
+                   int(info.accepted[e, 0, c]), int(info.worse[e, 0, c]), int(info.worse_accepted[e, 0, c])]
 
 
-def _append_metrics(path: pathlib.Path, info: sa.EpochInfo, first_epoch: int) -> None:
-    info = jax.tree.map(np.asarray, info)  # leaves [E, 1, C]
-    n_epochs, _, n_chains = info.energy.shape
-    with open(path, "a", newline="") as f:
-        w = csv.writer(f)
-        for e in range(n_epochs):
-            for c in range(n_chains):
-                w.writerow([first_epoch + e + 1, c, f"{info.temperature[e, 0, c]:.6g}",
-                            f"{info.energy[e, 0, c]:.7g}", f"{info.best_energy[e, 0, c]:.7g}",
-                            int(info.accepted[e, 0, c]), int(info.worse[e, 0, c]),
-                            int(info.worse_accepted[e, 0, c])])
+def chunk_runner(runner: sa.Runner, settings: sa.Settings) -> Callable[[sa.ChainState, int], tuple]:
+    """``loop.run``'s ``run_chunk``: n epochs, the telemetry ``[n, S, C]`` copied to the host."""
+    def run_chunk(state: sa.ChainState, n: int) -> tuple[sa.ChainState, sa.EpochInfo]:
+        state, info = runner.run(state, settings, n_epochs=n)
+        return state, jax.tree.map(np.asarray, info)  # host copy: no device op per statistic
+    return run_chunk
+
+
+def chunk_rule(config: RunConfig) -> Callable[[int], int]:
+    """Chunks of ``chunk_epochs`` that also end at each swap round, so chunking cannot move one."""
+    rounds = (config.exchange_every,) if config.exchange_every else ()
+    return loop.aligned_chunks(config.chunk_epochs, config.epochs, *rounds)
+
+
+def swap_rounds(config: RunConfig, settings: sa.Settings, counts: np.ndarray | None = None):
+    """``loop.run``'s ``after_chunk``: a replica-exchange round at each multiple of N = ``exchange_every``
+    epochs, or None without exchange.  ``counts`` (``[2]``) accumulates the (proposed, accepted) swaps."""
+    swap = make_exchange(config)
+    if swap is None:
+        return None
+
+    def after_chunk(state: sa.ChainState, epoch: int) -> sa.ChainState:
+        if epoch % config.exchange_every:
+            return state
+        state, attempted, accepted = swap(state, settings)
+        if counts is not None:
+            counts[:] += (int(np.sum(attempted)), int(np.sum(accepted)))
+        return state
+    return after_chunk
+
+
+def _postfix(state: sa.ChainState, info: sa.EpochInfo) -> dict:
+    """The progress bar's T, best energy and worse-move acceptance of the chunk's last epoch."""
+    return dict(T=f"{info.temperature[-1, 0, 0]:.3g}", best=f"{info.best_energy[-1].min():.4f}",
+                acc_worse=f"{float(np.nanmean(sa.acceptance_rate(info.worse_accepted[-1], info.worse[-1]))):.2f}")
 
 
 def host_state(state: sa.ChainState) -> sa.ChainState:
@@ -341,11 +360,8 @@ def _write_summary(path: pathlib.Path, state: sa.ChainState, report: objective.R
     cols = [np.arange(state.epoch.shape[1]), report.energy, report.error_equal, report.error_cm,
             report.stable_share, report.max_excursion, state.converged_epoch[0],
             sa.acceptance_rate(state.worse_accepted[0], state.worse[0]), sa.acceptance_rate(last.worse_accepted, last.worse)]
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(SUMMARY_FIELDS)
-        for row in zip(*(np.asarray(c) for c in cols)):
-            w.writerow([f"{x:.7g}" if isinstance(x, np.floating) else int(x) for x in row])
+    rundir.write_csv(path, SUMMARY_FIELDS, ([f"{x:.7g}" if isinstance(x, np.floating) else int(x) for x in row]
+                                            for row in zip(*(np.asarray(c) for c in cols))))
 
 
 def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
@@ -365,62 +381,39 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
       ConfigError, CheckpointError: with a one-line message; nothing in an
         existing run directory is changed before the checks pass.
     """
-    from tqdm.auto import tqdm
-
     config.validate()
-    run_dir = pathlib.Path(run_dir)
+    rd = run_directory(run_dir)
     runner, report_fn = make_engine(config)
     settings, state = start(config, runner)
-    swap = make_exchange(config)
     if resume:
-        with Checkpoints(run_dir / "checkpoints", create=False) as ckpt:
+        with rd.checkpoints(create=False) as ckpt:
             state = ckpt.restore(abstract_state(config, runner))
-        if _epoch_of(state) > config.epochs:
-            raise ConfigError(f"the run is already at epoch {_epoch_of(state)}, past --epochs {config.epochs}")
-        metrics = _metrics_up_to(run_dir / "metrics.csv", _epoch_of(state))
-        # Every check has passed: only now is the run directory written.
-        (run_dir / "config.json").write_text(config.to_json())
-        with open(run_dir / "metrics.csv", "w", newline="") as f:
-            csv.writer(f).writerows(metrics)
+        rd.resume(config, _epoch_of(state), config.epochs, "epoch", "--epochs")
     else:
-        prepare_run_dir(run_dir, config, overwrite)
-
+        rd.create(config, overwrite)
     first = _epoch_of(state)
-    info = None
+    metrics, = rd.logs
     swaps = np.zeros(2, np.int64)
     t_start = time.perf_counter()
-    with Checkpoints(run_dir / "checkpoints") as ckpt, tqdm(
-            total=config.epochs, initial=first, disable=not progress, unit="epoch",
-            desc="anneal", dynamic_ncols=True) as bar:
+    with rd.checkpoints() as ckpt, loop.progress_bar(config.epochs, first, "anneal", "epoch", _postfix,
+                                                     progress) as bar:
         if not resume:
             ckpt.save(0, state)
-        epoch = first
-        while epoch < config.epochs:
-            n = min(config.chunk_epochs - epoch % config.chunk_epochs, config.epochs - epoch)
-            if swap is not None:  # chunks end at each swap round, so chunking cannot move one
-                n = min(n, config.exchange_every - epoch % config.exchange_every)
-            state, info = runner.run(state, settings, n_epochs=n)
-            info = jax.tree.map(np.asarray, info)  # host copy: no device op per statistic
-            _append_metrics(run_dir / "metrics.csv", info, epoch)
-            epoch += n
-            if swap is not None and epoch % config.exchange_every == 0:
-                state, attempted, accepted = swap(state, settings)
-                swaps += (int(np.sum(attempted)), int(np.sum(accepted)))
-            if epoch // config.checkpoint_every > (epoch - n) // config.checkpoint_every or epoch == config.epochs:
-                ckpt.save(epoch, state)
-            bar.update(n)
-            bar.set_postfix(T=f"{info.temperature[-1, 0, 0]:.3g}", best=f"{info.best_energy[-1].min():.4f}",
-                            acc_worse=f"{float(np.nanmean(sa.acceptance_rate(info.worse_accepted[-1], info.worse[-1]))):.2f}")
+        done = loop.run(state, first, config.epochs, chunk_runner(runner, settings), chunk_rule(config),
+                        sink=lambda epoch, info: metrics.append(metric_rows(info, epoch)),
+                        after_chunk=swap_rounds(config, settings, swaps),
+                        checkpoint=loop.Checkpointing(every=config.checkpoint_every, save=ckpt.save), progress=bar)
     seconds = time.perf_counter() - t_start
+    state, info = done.state, done.outputs
     report = jax.tree.map(lambda x: np.asarray(x)[0],
                           jax.jit(jax.vmap(jax.vmap(report_fn, (0, None)), (0, 0)))(state.best_params, settings.task))
-    last = (sa.EpochInfo(*(x[-1, 0] for x in info)) if info is not None
-            else sa.EpochInfo(*(np.zeros(config.chains) for _ in sa.EpochInfo._fields)))
-    _write_summary(run_dir / "summary.csv", state, report, last)
+    last = (jax.tree.map(lambda x: x[-1, 0], info) if info is not None
+            else sa.EpochInfo(**{f: np.zeros(config.chains) for f in sa.EpochInfo._fields}))
+    _write_summary(rd / "summary.csv", state, report, last)
     t0 = float(np.asarray(settings.schedule.t0)[0])
-    plots.training_curves(run_dir / "metrics.csv", run_dir / "curves.png",
+    plots.training_curves(rd / "metrics.csv", rd / "curves.png",
                           title=f"{config.chains} chains, {'greedy (T = 0)' if config.greedy else f'T0 = {t0:.4g}'}")
-    return Result(run_dir, config, state, report, last, seconds, config.epochs - first, t0, tuple(map(int, swaps)))
+    return Result(rd.path, config, state, report, last, seconds, config.epochs - first, t0, tuple(map(int, swaps)))
 
 
 class Controllers(NamedTuple):

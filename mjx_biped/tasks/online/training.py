@@ -16,12 +16,11 @@ changing nothing on disk.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import math
 import pathlib
 import time
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -32,8 +31,7 @@ from mjx_biped.engine import sa
 from mjx_biped.robot import motion, perturbation
 from mjx_biped.tasks.offline import objective
 from mjx_biped.viz import plots
-from mjx_biped.runs import rundir
-from mjx_biped.runs.checkpoint import Checkpoints
+from mjx_biped.runs import loop, rundir
 from mjx_biped.engine.schedule import make_schedule
 from mjx_biped.runs.rundir import ConfigError, JsonConfig
 from mjx_biped.tasks.offline.training import INT32_MAX
@@ -183,10 +181,15 @@ def init_robots(config: OnlineConfig, online: balance.Online, settings: balance.
     return online.init(keys, settings)
 
 
+def run_directory(run_dir: str | pathlib.Path) -> rundir.RunDir:
+    """An online run directory: ``config.json``, ``checkpoints/`` and the ``records/`` log."""
+    path = pathlib.Path(run_dir)
+    return rundir.RunDir(path, logs=(rundir.NpzLog(path / "records"),))
+
+
 def _on_disk(robots, cycle) -> dict:
-    """A checkpoint: the non-empty leaves of the robots' state (orbax refuses empty arrays), and the cycle."""
-    leaves = {str(i): x for i, x in enumerate(jax.tree.leaves(robots)) if np.prod(np.shape(x)) > 0}
-    return {"leaves": leaves, "cycle": jnp.int32(cycle)}
+    """A checkpoint: the robots' whole state (``Checkpoints`` keys it ``robots/chain/params``, ...) and the cycle."""
+    return {"robots": robots, "cycle": jnp.int32(cycle)}
 
 
 def load_config(run_dir: pathlib.Path) -> OnlineConfig:
@@ -197,15 +200,23 @@ def load_config(run_dir: pathlib.Path) -> OnlineConfig:
 def restore(run_dir: pathlib.Path, config: OnlineConfig, online: balance.Online,
             settings: balance.Settings, step: int | None = None) -> tuple[balance.Robot, int]:
     """The robots of checkpoint ``step`` (default: the latest) of a run, and its cycle."""
-    abstract = jax.eval_shape(lambda: init_robots(config, online, settings))
-    with Checkpoints(pathlib.Path(run_dir) / "checkpoints", create=False) as ckpt:
-        disk = ckpt.restore(_on_disk(abstract, 0), step)
-    leaves = [disk["leaves"].get(str(i), jnp.zeros(x.shape, x.dtype)) for i, x in enumerate(jax.tree.leaves(abstract))]
-    return jax.tree.unflatten(jax.tree.structure(abstract), leaves), int(disk["cycle"])
+    abstract = jax.eval_shape(lambda: _on_disk(init_robots(config, online, settings), 0))
+    with run_directory(run_dir).checkpoints(create=False) as ckpt:
+        disk = ckpt.restore(abstract, step)
+    return disk["robots"], int(disk["cycle"])
 
 
-def _record_path(run_dir: pathlib.Path, cycle: int) -> pathlib.Path:
-    return run_dir / "records" / f"{cycle:09d}.npz"
+def _chunk_rule(config: OnlineConfig) -> Callable[[int], int]:
+    """Chunks of ``chunk_cycles`` from the current cycle, cut to whole ``record_every`` samples (0: too few left)."""
+    def chunk(cycle: int) -> int:
+        n = min(config.chunk_cycles, config.max_cycles - cycle)
+        return n - n % config.record_every
+    return chunk
+
+
+def _decided(robots: balance.Robot) -> bool:
+    """Every robot has a verdict (none is still running)."""
+    return not (np.asarray(robots.status) == balance.RUNNING).any()
 
 
 def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False, overwrite: bool = False,
@@ -215,58 +226,41 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
     ``params`` (``[P]``, fresh runs only) replaces every robot's initial networks,
     e.g. retrained ones driven with ``max_epochs = 0``.
     """
-    from tqdm.auto import tqdm
-
     config.validate()
-    run_dir = pathlib.Path(run_dir)
+    rd = run_directory(run_dir)
     online = balance.make(config.controller)
     settings = config.settings()
-    if not resume:
-        rundir.prepare(run_dir, overwrite)
-        (run_dir / "records").mkdir()
     if resume:
-        robots, cycle = restore(run_dir, config, online, settings)
-        if cycle > config.max_cycles:
-            raise ConfigError(f"the run is already at cycle {cycle}, past --max-cycles {config.max_cycles}")
-        for path in (run_dir / "records").glob("*.npz"):
-            if int(path.stem) >= cycle:  # written after the checkpoint
-                path.unlink()
-        (run_dir / "config.json").write_text(config.to_json())
+        robots, cycle = restore(rd.path, config, online, settings)
+        rd.resume(config, cycle, config.max_cycles, "cycle", "--max-cycles")
     else:
+        rd.create(config, overwrite)
         robots, cycle = init_robots(config, online, settings), 0
         if params is not None:
             chain = robots.chain._replace(params=jnp.broadcast_to(params, robots.chain.params.shape))
             robots = robots._replace(chain=chain)
-        (run_dir / "config.json").write_text(config.to_json())
-    start = cycle
+    records, = rd.logs
     n_targets = int(settings.motion.shape[1])
+
+    def postfix(robots: balance.Robot, _) -> dict:
+        status = np.asarray(robots.status)
+        return dict(target=f"{np.median(np.asarray(robots.target)) + 1:.0f}/{n_targets}",
+                    standing=f"{int(np.sum(status <= balance.COMPLETED))}/{len(status)}",
+                    done=int(np.sum(status == balance.COMPLETED)))
+
     t_start = time.perf_counter()
-    with Checkpoints(run_dir / "checkpoints") as ckpt, tqdm(
-            total=config.max_cycles, initial=start, disable=not progress, unit="cycle", desc="online",
-            dynamic_ncols=True) as bar:
+    with rd.checkpoints() as ckpt, loop.progress_bar(config.max_cycles, cycle, "online", "cycle", postfix,
+                                                     progress) as bar:
         if not resume:
             ckpt.save(0, _on_disk(robots, 0))
-        while cycle < config.max_cycles and (np.asarray(robots.status) == balance.RUNNING).any():
-            n = min(config.chunk_cycles, config.max_cycles - cycle)
-            n -= n % config.record_every
-            if n == 0:
-                break
-            robots, records = online.run(robots, settings, n)
-            np.savez(_record_path(run_dir, cycle), **jax.tree.map(np.asarray, records)._asdict())
-            cycle += n
-            status = np.asarray(robots.status)
-            if cycle // config.checkpoint_every > (cycle - n) // config.checkpoint_every or cycle >= config.max_cycles \
-                    or (status != balance.RUNNING).all():
-                ckpt.save(cycle, _on_disk(robots, cycle))
-            bar.update(n)
-            bar.set_postfix(target=f"{np.median(np.asarray(robots.target)) + 1:.0f}/{n_targets}",
-                            standing=f"{int(np.sum(status <= balance.COMPLETED))}/{len(status)}",
-                            done=int(np.sum(status == balance.COMPLETED)))
+        done = loop.run(robots, cycle, config.max_cycles, lambda r, n: online.run(r, settings, n), _chunk_rule(config),
+                        sink=lambda c, rec: records.write(c, jax.tree.map(np.asarray, rec)._asdict()),
+                        checkpoint=loop.Checkpointing(every=config.checkpoint_every,
+                                                      save=lambda c, r: ckpt.save(c, _on_disk(r, c))),
+                        stop=_decided, progress=bar)
     seconds = time.perf_counter() - t_start
-    table = finish(run_dir, config, robots, settings, cycle)
-    return Result(run_dir, config, robots, table, seconds, cycle - start)
-
-
+    table = finish(rd.path, config, done.state, settings, done.step)
+    return Result(rd.path, config, done.state, table, seconds, done.step - cycle)
 
 
 SUMMARY_FIELDS = ("robot", "group", "status", "cycles", "sim_seconds", "sa_epochs", "worst_excursion",
@@ -275,11 +269,7 @@ SUMMARY_FIELDS = ("robot", "group", "status", "cycles", "sim_seconds", "sa_epoch
 
 def read_records(run_dir: str | pathlib.Path) -> dict[str, np.ndarray]:
     """The trajectory samples of a run, ``[T, R, ...]`` per ``balance.Record`` field."""
-    paths = sorted((pathlib.Path(run_dir) / "records").glob("*.npz"))
-    if not paths:
-        return {}
-    parts = [dict(np.load(p)) for p in paths]
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return rundir.NpzLog(pathlib.Path(run_dir) / "records").read()
 
 
 def closing_table(config: OnlineConfig, robots: balance.Robot, cycles: int) -> list[dict]:
@@ -307,25 +297,23 @@ def finish(run_dir: pathlib.Path, config: OnlineConfig, robots: balance.Robot, s
     """Writes summary.csv, groups.csv, trajectory.npz, buffer.npz and the figures; returns the closing table."""
     r = jax.tree.map(np.asarray, robots._replace(data=None, chain=robots.chain._replace(key=None)))
     names = [g[0] for g in config.groups() for _ in range(config.chains)]
-    with open(run_dir / "summary.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(SUMMARY_FIELDS)
-        for i, name in enumerate(names):
-            ran = r.finished[i] if r.finished[i] >= 0 else cycles
-            w.writerow([i, name, balance.STATUS_NAMES[r.status[i]], int(ran), f"{ran * DT:.3f}",
-                        int(r.chain.epoch[i]), f"{r.worst_excursion[i]:.5f}",
-                        int(r.target[i]) + int(r.learned[i]), int(min(r.buffer.count[i], r.buffer.x.shape[1])),
-                        f"{sa.acceptance_rate(r.chain.worse_accepted[i], r.chain.worse[i]):.3f}"])
+    rows = []
+    for i, name in enumerate(names):
+        ran = r.finished[i] if r.finished[i] >= 0 else cycles
+        rows.append([i, name, balance.STATUS_NAMES[r.status[i]], int(ran), f"{ran * DT:.3f}",
+                     int(r.chain.epoch[i]), f"{r.worst_excursion[i]:.5f}",
+                     int(r.target[i]) + int(r.learned[i]), int(min(r.buffer.count[i], r.buffer.x.shape[1])),
+                     f"{sa.acceptance_rate(r.chain.worse_accepted[i], r.chain.worse[i]):.3f}"])
+    rundir.write_csv(run_dir / "summary.csv", SUMMARY_FIELDS, rows)
     table = closing_table(config, robots, cycles)
-    with open(run_dir / "groups.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(table[0]))
-        w.writeheader()
-        w.writerows(table)
+    rundir.write_csv(run_dir / "groups.csv", list(table[0]), [list(t.values()) for t in table])
     kept = np.minimum(r.buffer.count, r.buffer.x.shape[1])
-    np.savez(run_dir / "buffer.npz", x=r.buffer.x, y=r.buffer.y, kept=kept, group=np.array(names))
+    rundir.atomic_write(run_dir / "buffer.npz", lambda tmp: np.savez(tmp, x=r.buffer.x, y=r.buffer.y, kept=kept,
+                                                                      group=np.array(names)))
     records = read_records(run_dir)
     if records:
-        np.savez_compressed(run_dir / "trajectory.npz", group=np.array(names), dt=DT, **records)
+        rundir.atomic_write(run_dir / "trajectory.npz", lambda tmp: np.savez_compressed(
+            tmp, group=np.array(names), dt=DT, **records))
         plots.online_figures(records, names, run_dir, delta_c=config.delta_c)
     return table
 
