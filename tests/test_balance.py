@@ -6,6 +6,7 @@ chunk length serve every test, so the loop compiles once.
 """
 
 import dataclasses
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -151,6 +152,21 @@ def test_resume_is_bit_exact(tmp_path, full_run):
         for k in a.files:
             np.testing.assert_array_equal(a[k], b[k])
     assert (tmp_path / "r" / "summary.csv").read_text() == (full_run.run_dir / "summary.csv").read_text()
+
+
+def test_resume_after_a_stop_between_checkpoints_rewrites_the_later_records(tmp_path, full_run):
+    """Records written after the last checkpoint (a run stopped mid-way) are replaced on resume."""
+    run_dir = tmp_path / "r"
+    shutil.copytree(full_run.run_dir, run_dir)
+    shutil.rmtree(run_dir / "checkpoints" / str(2 * CHUNK))  # as if stopped after the last chunk's records
+    (run_dir / "records" / f"{CHUNK:09d}.npz").write_bytes(b"stale")
+    resumed = training.run(CONFIG, run_dir, resume=True, progress=False)
+    assert resumed.cycles_run == CHUNK
+    assert sorted(p.name for p in (run_dir / "records").iterdir()) == [f"{0:09d}.npz", f"{CHUNK:09d}.npz"]
+    a, b = np.load(run_dir / "trajectory.npz"), np.load(full_run.run_dir / "trajectory.npz")
+    for k in a.files:
+        np.testing.assert_array_equal(a[k], b[k])
+    assert (run_dir / "summary.csv").read_text() == (full_run.run_dir / "summary.csv").read_text()
 
 
 def test_run_directory_has_the_figures_and_table(full_run):
