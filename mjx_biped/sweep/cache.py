@@ -1,4 +1,4 @@
-"""The sweep directory: atomic writes, the ``groups/`` cache of finished groups, and ``done.json``.
+"""The sweep directory: the ``groups/`` cache of finished groups, and ``done.json``.
 
 The sweep directory holds ``sweep.toml`` (the file's text), ``groups/<id>.npz``
 (each finished group, written atomically: a restarted sweep recomputes none of
@@ -12,34 +12,14 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import pathlib
 import zipfile
-from typing import Callable
 
 import numpy as np
 
+from mjx_biped.runs.rundir import atomic_write, write_text
 from mjx_biped.sweep.grouping import Group, run_configs
 from mjx_biped.sweep.spec import Sweep, SweepError, canonical, digest
-
-
-def atomic_write(path: pathlib.Path, write: Callable[[pathlib.Path], None]) -> None:
-    """``write(tmp)`` then ``os.replace(tmp, path)``: a reader sees the old file or the new, never half.
-
-    The temporary file keeps ``path``'s suffix, so writers that infer the
-    format from it (numpy, matplotlib) behave as for ``path``.
-    """
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def write_text(path: pathlib.Path, text: str) -> None:
-    """``text`` into ``path``, atomically."""
-    atomic_write(path, lambda tmp: tmp.write_text(text))
 
 
 def prepare_dir(sweep: Sweep) -> None:

@@ -14,6 +14,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
+from mjx_biped.runs import loop
 from mjx_biped.sweep import cache
 from mjx_biped.sweep.grouping import Group, plan, proposals, run_configs
 from mjx_biped.sweep.report import OUTPUTS, write_outputs
@@ -41,9 +42,8 @@ def run_group(sweep: Sweep, group: Group, on_chunk: Callable[[int], None] = lamb
     Each member's settings and state are made from its own ``RunConfig``
     (seed = ``run_seed``), exactly as a single run makes them
     (``training.start``: it resolves an automatic T0); then all are stacked
-    along S and run in chunks of ``chunk_epochs`` (ending at each
-    replica-exchange round, where the config has one, as ``training.train``
-    does).  ``on_chunk(proposals)`` is called after each chunk (the progress bar).
+    along S and run by the one run loop (``runs.loop``) with the chunk rule and
+    replica-exchange rounds of ``training.train``.  ``on_chunk(proposals)`` is called after each chunk (the progress bar).
     """
     import jax
     import jax.numpy as jnp
@@ -54,18 +54,10 @@ def run_group(sweep: Sweep, group: Group, on_chunk: Callable[[int], None] = lamb
     stack = lambda trees: jax.tree.map(lambda *xs: jnp.concatenate(xs, 0), *trees)
     settings, state = (stack(parts) for parts in zip(*(training.start(c, runner) for c in runs)))
     static = group.static
-    swap = training.make_exchange(static)
-    infos, epoch = [], 0
-    while epoch < static.epochs:
-        n = min(static.chunk_epochs - epoch % static.chunk_epochs, static.epochs - epoch)
-        if swap is not None:
-            n = min(n, static.exchange_every - epoch % static.exchange_every)
-        state, info = runner.run(state, settings, n_epochs=n)
-        infos.append(jax.tree.map(np.asarray, info))  # leaves [n, S, C]
-        epoch += n
-        if swap is not None and epoch % static.exchange_every == 0:
-            state = swap(state, settings)[0]
-        on_chunk(n * len(runs) * static.chains * static.k)
+    infos = []  # one host copy per chunk, leaves [n, S, C]
+    state = loop.run(state, 0, static.epochs, training.chunk_runner(runner, settings), training.chunk_rule(static),
+                     sink=lambda epoch, info: infos.append(info), after_chunk=training.swap_rounds(static, settings),
+                     progress=lambda n, st, info: on_chunk(n * len(runs) * static.chains * static.k)).state
     real = len(group.members)
     info = jax.tree.map(lambda *xs: np.moveaxis(np.concatenate(xs, 0), 0, 1)[:real], *infos)  # [S, E, C]
     rep = jax.tree.map(lambda x: np.asarray(x)[:real], report(state.best_params, settings.task))
