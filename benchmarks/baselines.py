@@ -38,6 +38,7 @@ import numpy as np
 import optax
 
 from mjx_biped.engine import baselines, devices, sa
+from mjx_biped.engine.runner import device_count_for
 from mjx_biped.tasks.offline import objective, training
 
 # The benchmarks' shared helpers (this script's folder is on sys.path when it runs).
@@ -176,7 +177,7 @@ def measure(plan: Plan) -> tuple[list[Measured], dict]:
                 ref_state = ref_runner.run(ref_state, ref.hyper, ref_steps)[0]
             jax.block_until_ready(ref_state)
             engine_rates.append(ref_calls * ref_steps * ref.opt.evaluations * plan.chains / (time.perf_counter() - t))
-        n_dev = sa.device_count_for(m.chains, jax.local_devices()[:m.max_devices])
+        n_dev = device_count_for(m.chains, jax.local_devices()[:m.max_devices])
         results.append(Measured(m.label, m.chains, n_dev, m.opt.evaluations, best, trace.seconds[0], rates,
                                 engine_rates))
         log(f"{m.label}: median best {float(np.median(trace.best_energy[-1])):.4f}, "

@@ -1,7 +1,7 @@
 """Online loop throughput: physics steps per second of the full controller loop against native MuJoCo.
 
 Measures physics steps per second (robots x control cycles per second) of the
-online loop of Algorithm 3 (``balance.make(controller).run``: the eight joint
+online loop of Algorithm 3 (``env.make(controller).run``: the eight joint
 networks, simulated annealing while the error is above Δe, the ankle rule and
 one ``mjx.step`` per cycle), built from ``training.OnlineConfig`` the way the CLI
 builds it, at 1, 64 and 256 robots.  To find where the time goes, the same
@@ -158,10 +158,9 @@ def bare_mjx(m, ctrl, robots: int, block: int):
     """``fn(d0) -> d``: ``robots`` MJX copies stepped through ``ctrl`` in a vmapped scan, sharded as the loop."""
     import jax
     import jax.numpy as jnp
-    import numpy as np
     from mujoco import mjx
 
-    from mjx_biped.engine import sa
+    from mjx_biped.engine import runner
 
     mx = mjx.put_model(m, impl="jax")
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
@@ -169,26 +168,15 @@ def bare_mjx(m, ctrl, robots: int, block: int):
     d0 = jax.jit(lambda: mjx.forward(mx, mjx.make_data(mx)))()
     batch = jax.tree.map(lambda x: jnp.broadcast_to(x, (robots, *x.shape)), d0)
 
-    def run_block(d):
+    def run_block(d, inputs, n):
         def body(d, c):
             return jax.vmap(lambda di: mjx.step(mx, di.replace(ctrl=c)))(d), None
 
-        return jax.lax.scan(body, d, ctrl)[0]
+        return jax.lax.scan(body, d, ctrl)[0], ()
 
-    def run_local(d):
-        n = d.qpos.shape[0]
-        blocks = n // block if n > block and n % block == 0 else 1
-        if blocks == 1:
-            return run_block(d)
-        out = jax.lax.map(run_block, jax.tree.map(lambda x: x.reshape(blocks, n // blocks, *x.shape[1:]), d))
-        return jax.tree.map(lambda x: x.reshape(n, *x.shape[2:]), out)
-
-    n_dev = sa.device_count_for(robots)
-    mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:n_dev]), ("robots",))
-    spec = jax.sharding.PartitionSpec("robots")
-    fn = jax.jit(jax.shard_map(run_local, mesh=mesh, in_specs=(spec,), out_specs=spec, check_vma=False))
-    batch = jax.device_put(batch, jax.sharding.NamedSharding(mesh, spec))
-    return fn, batch, n_dev
+    bare = runner.make_batch(run_block, axis=0, block=block, check_vma=False)
+    batch, _ = bare.place(batch, ())
+    return (lambda d: bare.run(d, (), len(ctrl))[0]), batch, runner.device_count_for(robots)
 
 
 def worker(kind: Kind, robots: int, plan: Plan) -> dict:
@@ -199,9 +187,9 @@ def worker(kind: Kind, robots: int, plan: Plan) -> dict:
     import jax.numpy as jnp
     import numpy as np
 
-    from mjx_biped.tasks.online import balance, training
+    from mjx_biped.engine import runner
     from mjx_biped.robot import model
-    from mjx_biped.engine import sa
+    from mjx_biped.tasks.online import env, task, training
 
     rss_import = peak_rss_mib()
     config = training.OnlineConfig(chains=robots, **CONFIG_KW)
@@ -224,12 +212,12 @@ def worker(kind: Kind, robots: int, plan: Plan) -> dict:
         controller = config.controller
         if kind.name == "loop-nosa-buf1":  # what the per-robot buffer of 1024 pairs costs the loop
             controller = dataclasses.replace(controller, buffer_size=1)
-        on = balance.make(controller)
+        on = env.make(controller)
         settings = config.settings()
         if kind.name.startswith("loop-nosa"):
             settings = settings._replace(max_epochs=jnp.zeros_like(settings.max_epochs))
         state = jax.block_until_ready(training.init_robots(config, on, settings))
-        n_dev = sa.device_count_for(robots)
+        n_dev = runner.device_count_for(robots)
         call = lambda s: on.run(s, settings, plan.cycles)[0]
     setup_s = time.perf_counter() - t
 
@@ -272,8 +260,8 @@ def worker(kind: Kind, robots: int, plan: Plan) -> dict:
         spent = (np.asarray(state.chain.epoch) - epochs0) / cycles
         status = np.asarray(state.status)
         extra = dict(epochs_mean=float(spent.mean()), epochs_max=float(spent.max()),
-                     running=int(np.sum(status == balance.RUNNING)),
-                     fell=int(np.sum(status == balance.FELL)),
+                     running=int(np.sum(status == task.Verdict.RUNNING)),
+                     fell=int(np.sum(status == task.Verdict.FELL)),
                      target=float(np.median(np.asarray(state.target))))
     else:  # bare MJX: how far from native after the same controls
         _, q_native = native.run()
@@ -402,7 +390,7 @@ def render(results: list[dict], command: str, plan: Plan, quick: bool, load: tup
         "## Online loop throughput" + (" (quick smoke run, not a measurement)" if quick else ""),
         "",
         "Physics steps per second (robots x control cycles / wall time) of the online loop "
-        "(`balance.make(config.controller).run`: eight 44-20-1 networks, SA while the error is above Δe, "
+        "(`env.make(config.controller).run`: eight 44-20-1 networks, SA while the error is above Δe, "
         "the ankle rule, one `mjx.step` per cycle) built from `OnlineConfig(chains=R, tilt_deg=0, added_mass=0, "
         f"delta_c={CONFIG_KW['delta_c']:g})` (clean robots on the frontal motion; every other setting the "
         "default), and the same robots and chunk as bare MJX, against native MuJoCo stepping the same model "

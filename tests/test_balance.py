@@ -15,7 +15,7 @@ import pytest
 from mujoco import mjx
 
 from mjx_biped.cli import online as online_cli
-from mjx_biped.tasks.online import balance, retrain, training
+from mjx_biped.tasks.online import env, observe, retrain, task, training
 from mjx_biped.robot import model, motion, perturbation
 
 CHUNK = 50
@@ -27,7 +27,7 @@ pytestmark = pytest.mark.timeout(900)
 
 @pytest.fixture(scope="module")
 def loop():
-    on = balance.make(CONFIG.controller)
+    on = env.make(CONFIG.controller)
     settings = CONFIG.settings()
     return on, settings, training.init_robots(CONFIG, on, settings)
 
@@ -65,11 +65,11 @@ def test_target_advances_only_once_learned(trajectory):
 
 
 def test_ankle_rule_moves_the_com_toward_the_light_side(mj_model):
-    lean = jnp.asarray(balance.lean_directions(mj_model))
+    lean = jnp.asarray(task.lean_directions(mj_model))
     # Positive left ankle pitch leans the body forward (+x), positive left ankle roll to the left (+y),
     # as the joint axes (0 -1 0) and (1 0 0) in the MJCF say.
     np.testing.assert_array_equal(lean, [[1, 0], [0, 1]])
-    rule = lambda s: np.asarray(balance.ankle_rule(jnp.asarray(s, jnp.float32), lean, 0.01, 0.1, 10.0))
+    rule = lambda s: np.asarray(task.ankle_rule(jnp.asarray(s, jnp.float32), lean, 0.01, 0.1, 10.0))
     # s1 front-left, s2 front-right, s3 rear-right, s4 rear-left.
     np.testing.assert_allclose(rule([100, 100, 50, 50]), [-0.01, 0.0])  # front heavy: lean back
     np.testing.assert_allclose(rule([50, 50, 100, 100]), [0.01, 0.0])  # rear heavy: lean forward
@@ -122,7 +122,7 @@ def test_nan_in_one_robot_leaves_the_others_bit_identical(loop, trajectory):
     data = robots.data
     poisoned = robots._replace(data=data.replace(qvel=data.qvel.at[1].set(jnp.nan)))
     out, rec = _run(on, poisoned, settings)
-    assert int(out.status[1]) == balance.DIVERGED
+    assert int(out.status[1]) == task.Verdict.DIVERGED
     others = np.arange(len(out.status)) != 1
     for a, b in zip(jax.tree.leaves(rec), jax.tree.leaves(clean_rec)):
         np.testing.assert_array_equal(a[:, others], b[:, others])
@@ -163,7 +163,7 @@ def test_run_directory_has_the_figures_and_table(full_run):
 
 def test_retrained_networks_fit_the_pairs_and_drive(full_run):
     x, y = retrain.load_pairs(full_run.run_dir)
-    assert x.shape[1] == balance.N_INPUTS and y.shape[1] == len(balance.NET_JOINTS) and len(x) > 0
+    assert x.shape[1] == observe.N_INPUTS and y.shape[1] == len(task.NET_JOINTS) and len(x) > 0
     params, fit = retrain.fit(CONFIG.controller, x, y, jax.random.key(0), steps=300, batch=64, learning_rate=1e-2)
     assert fit.mse < 0.5 * fit.mse_start
     driven = retrain.drive(full_run.run_dir, params, progress=False)

@@ -15,8 +15,8 @@ evaluations of the same ``energy(params, task)`` (the offline task's Eq. 3,
   optional extra ``[evosax]``; ``evosax_missing`` says why it cannot be used);
   one step = one generation of ``population_size`` evaluations.
 
-``make_runner`` batches any of them over chains the way ``sa.make_runner``
-does (``vmap``, the chain axis sharded over the local devices), and
+``make_runner`` batches any of them over chains with the engine's one batch
+runner (``runner.make_batch``: the chain axis sharded over the local devices), and
 ``run_budget`` runs a budget of evaluations and returns the best energy
 against the evaluations spent.  Hyperparameters are traced arguments
 (``hyper``), so one compiled program serves every value.
@@ -24,7 +24,6 @@ against the evaluations spent.  Hyperparameters are traced arguments
 
 from __future__ import annotations
 
-import functools
 import importlib.metadata
 import math
 import time
@@ -36,6 +35,7 @@ import numpy as np
 import optax
 
 from mjx_biped.engine import sa
+from mjx_biped.engine.runner import make_batch
 
 # The evosax release this module is written against (its API changed a lot across versions).
 EVOSAX_VERSION = "0.3.2"
@@ -208,31 +208,22 @@ class Runner(NamedTuple):
 
 
 def make_runner(opt: Optimiser, max_devices: int | None = None) -> Runner:
-    """Batches ``opt`` over chains, the chain axis sharded over the local devices as in ``sa.make_runner``.
+    """Batches ``opt`` over chains, the chain axis sharded over the local devices (``make_batch``).
 
     ``max_devices`` caps the devices used (evosax's CMA_ES, whose generation
     holds an eigendecomposition, hung here on 2 virtual CPU devices; on 1 it runs).
     """
-    devices = jax.local_devices()[:max_devices]
     batched = jax.vmap(opt.step, in_axes=(0, None))
 
-    def run_local(state, hyper, n_steps):
+    def run_block(state, hyper, n_steps):
         return jax.lax.scan(lambda s, _: batched(s, hyper), state, None, length=n_steps)
 
-    @functools.cache
-    def compiled(n_steps: int, n_devices: int):
-        mesh = jax.sharding.Mesh(np.array(devices[:n_devices]), ("chains",))
-        spec = jax.sharding.PartitionSpec
-        # check_vma off: a baseline may return a leaf that no chain changes (evosax's constant std), which
-        # is the same on every device; nothing here communicates across devices.
-        fn = jax.jit(jax.shard_map(functools.partial(run_local, n_steps=n_steps), mesh=mesh, check_vma=False,
-                                   in_specs=(spec("chains"), spec()), out_specs=(spec("chains"), spec(None, "chains"))))
-        return fn, (jax.sharding.NamedSharding(mesh, spec("chains")), jax.sharding.NamedSharding(mesh, spec()))
+    # check_vma off: a baseline may return a leaf that no chain changes (evosax's constant std), which
+    # is the same on every device; nothing here communicates across devices.
+    batch = make_batch(run_block, max_devices=max_devices, check_vma=False)
 
     def run(state, hyper, n_steps: int):
-        n_chains = jax.tree.leaves(state)[0].shape[0]
-        fn, (chains, replicated) = compiled(int(n_steps), sa.device_count_for(n_chains, devices))
-        return fn(jax.device_put(state, chains), jax.device_put(hyper, replicated))
+        return batch.run(state, hyper, n_steps)
 
     return Runner(jax.jit(jax.vmap(opt.init, in_axes=(0, 0, None))), run)
 

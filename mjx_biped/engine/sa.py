@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_biped.engine import runner
 from mjx_biped.engine.schedule import Schedule, temperature
 
 Energy = Callable[[jax.Array, Any], jax.Array]
@@ -315,61 +316,22 @@ def _batched(fn):
     return jax.vmap(jax.vmap(fn, in_axes=(0, 0, None)), in_axes=(0, 0, 0))
 
 
-def _blocks(x: jax.Array, n: int) -> jax.Array:
-    """``[S, C, ...]`` → ``[n, S, C / n, ...]``."""
-    return jnp.swapaxes(x.reshape(x.shape[0], n, x.shape[1] // n, *x.shape[2:]), 0, 1)
-
-
-def _unblocks(x: jax.Array, axis: int) -> jax.Array:
-    """Inverse of ``_blocks`` for a leaf whose chain axis is ``axis`` once the block axis is gone."""
-    x = jnp.moveaxis(x, 0, axis)
-    return x.reshape(*x.shape[:axis], x.shape[axis] * x.shape[axis + 1], *x.shape[axis + 2:])
-
-
-def device_count_for(n_chains: int, devices=None) -> int:
-    """How many devices share ``n_chains``: the most that divide it evenly."""
-    n = len(jax.local_devices() if devices is None else devices)
-    return max(d for d in range(1, n + 1) if n_chains % d == 0)
-
-
 def make_runner(kernel: Kernel, chain_block: int = 32) -> Runner:
     """Batches a kernel over settings × chains and compiles it.
 
-    The chain axis is sharded over the local devices (``jax.shard_map``; the
-    most devices that divide the chain count, so a prime count runs on one).
-    Where a device's share of chains is a multiple of ``chain_block`` and larger,
-    it runs them in blocks of ``chain_block`` one after another, each block
-    through all the chunk's epochs, so its working set stays in cache.  Neither
-    the device count nor the blocking changes a chain's result.
+    The chain axis is sharded over the local devices and a device runs its
+    chains in blocks of ``chain_block`` (``runner.make_batch``); neither the
+    device count nor the blocking changes a chain's result.
     """
     batched_step = jax.vmap(jax.vmap(kernel.step, in_axes=(0, None)), in_axes=(0, 0))
 
     def run_block(state, settings, n_epochs):
         return jax.lax.scan(lambda s, _: batched_step(s, settings), state, None, length=n_epochs)
 
-    def run_local(state, settings, n_epochs):
-        chains = state.epoch.shape[1]
-        n = chains // chain_block if chains > chain_block and chains % chain_block == 0 else 1
-        if n == 1:
-            return run_block(state, settings, n_epochs)
-        out, info = jax.lax.map(lambda st: run_block(st, settings, n_epochs),
-                                jax.tree.map(lambda x: _blocks(x, n), state))
-        return jax.tree.map(lambda x: _unblocks(x, 1), out), jax.tree.map(lambda x: _unblocks(x, 2), info)
-
-    @functools.cache
-    def compiled(n_epochs: int, n_devices: int):
-        mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:n_devices]), ("chains",))
-        spec = jax.sharding.PartitionSpec
-        fn = jax.jit(jax.shard_map(
-            functools.partial(run_local, n_epochs=n_epochs), mesh=mesh,
-            in_specs=(spec(None, "chains"), spec()), out_specs=(spec(None, "chains"), spec(None, None, "chains"))))
-        shardings = (jax.sharding.NamedSharding(mesh, spec(None, "chains")), jax.sharding.NamedSharding(mesh, spec()))
-        return fn, shardings
+    batch = runner.make_batch(run_block, axis=1, block=chain_block)
 
     def run(state: ChainState, settings: Settings, n_epochs: int):
-        fn, (chains_sharded, replicated) = compiled(int(n_epochs), device_count_for(state.epoch.shape[1]))
-        # Placing the inputs as the program expects them keeps one compilation per shape.
-        return fn(jax.device_put(state, chains_sharded), jax.device_put(settings, replicated))
+        return batch.run(state, settings, n_epochs)
 
     @functools.partial(jax.jit, static_argnums=2)
     def probe(state: ChainState, settings: Settings, n: int) -> jax.Array:

@@ -89,7 +89,7 @@ def online_figures(records: dict[str, np.ndarray], names: list[str], out_dir: st
     whose lag is the Δc ramp (Fig. 11).  The first robot of each group is drawn
     in the last two.
     """
-    from mjx_biped.tasks.online.balance import NET_JOINTS
+    from mjx_biped.tasks.online.task import NET_JOINTS
 
     plt = _pyplot()
     out_dir = pathlib.Path(out_dir)

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mjx_biped.tasks.online import balance, training
+from mjx_biped.tasks.online import env, task, training
 from mjx_biped.tasks.offline.training import ConfigError
 
 
@@ -48,13 +48,13 @@ def load_pairs(run_dir: str | pathlib.Path) -> tuple[np.ndarray, np.ndarray]:
     return x, y
 
 
-def fit(controller: balance.Controller, x: np.ndarray, y: np.ndarray, key: jax.Array, steps: int = 3000,
+def fit(controller: task.Controller, x: np.ndarray, y: np.ndarray, key: jax.Array, steps: int = 3000,
         batch: int = 256, learning_rate: float = 1e-3, limits_w=(-0.1, 0.1)) -> tuple[jax.Array, Fit]:
     """Adam on mini-batches of the pairs; returns the flat parameters of the eight networks and the fit."""
-    outputs = balance.make(controller).outputs
+    outputs = env.make(controller).outputs
     x, y = jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32)
     key_init, key_batches = jax.random.split(key)
-    keys = jax.random.split(key_init, len(balance.NET_JOINTS))
+    keys = jax.random.split(key_init, len(task.NET_JOINTS))
     mlp = controller.mlp
     params = jax.vmap(lambda k: mlp.init(k, jnp.asarray(limits_w, jnp.float32)))(keys).reshape(-1)
     mse = lambda p, xb, yb: jnp.mean((outputs(p, xb) - yb) ** 2)

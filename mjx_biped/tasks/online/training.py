@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_biped.tasks.online import balance
+from mjx_biped.tasks.online import env, task
 from mjx_biped.engine import sa
 from mjx_biped.robot import motion, perturbation
 from mjx_biped.tasks.offline import objective
@@ -130,8 +130,8 @@ class OnlineConfig(JsonConfig):
             raise ConfigError(str(err)) from None
 
     @property
-    def controller(self) -> balance.Controller:
-        return balance.Controller(hidden=tuple(self.hidden), k=self.k, record_every=self.record_every)
+    def controller(self) -> task.Controller:
+        return task.Controller(hidden=tuple(self.hidden), k=self.k, record_every=self.record_every)
 
     def groups(self) -> list[tuple[str, float, float]]:
         """``(name, tilt_deg, added_mass)`` of each perturbation group."""
@@ -142,13 +142,13 @@ class OnlineConfig(JsonConfig):
             out.append((f"mass {self.added_mass:g} kg", 0.0, self.added_mass))
         return out
 
-    def settings(self) -> balance.Settings:
+    def settings(self) -> task.Settings:
         """Per-robot settings ``[R]``, groups one after another."""
         groups = self.groups()
         tilt = np.repeat([g[1] for g in groups], self.chains)
         mass = np.repeat([g[2] for g in groups], self.chains)
         n = len(tilt)
-        one = balance.Settings(
+        one = task.Settings(
             sa=sa.Settings(schedule=make_schedule(self.t0, self.delta_t, self.temp_var, self.delta_epoch, None),
                            limits_v=jnp.asarray(self.limits_v, jnp.float32), target_energy=jnp.float32(self.delta_e),
                            task=objective.make_weights(self.alpha, self.beta, self.limits_w)),
@@ -172,13 +172,13 @@ def flag(name: str) -> str:
 class Result(NamedTuple):
     run_dir: pathlib.Path
     config: OnlineConfig
-    robots: balance.Robot  # leaves [R, ...]
+    robots: env.Robot  # leaves [R, ...]
     table: list[dict]  # the closing table, one dict per group
     seconds: float
     cycles_run: int
 
 
-def init_robots(config: OnlineConfig, online: balance.Online, settings: balance.Settings) -> balance.Robot:
+def init_robots(config: OnlineConfig, online: env.Online, settings: task.Settings) -> env.Robot:
     keys = sa.chain_keys(config.seed, 1, settings.delta_c.shape[0])[0]
     return online.init(keys, settings)
 
@@ -194,8 +194,8 @@ def load_config(run_dir: pathlib.Path) -> OnlineConfig:
     return rundir.load_config(run_dir, OnlineConfig)
 
 
-def restore(run_dir: pathlib.Path, config: OnlineConfig, online: balance.Online,
-            settings: balance.Settings, step: int | None = None) -> tuple[balance.Robot, int]:
+def restore(run_dir: pathlib.Path, config: OnlineConfig, online: env.Online,
+            settings: task.Settings, step: int | None = None) -> tuple[env.Robot, int]:
     """The robots of checkpoint ``step`` (default: the latest) of a run, and its cycle."""
     abstract = jax.eval_shape(lambda: init_robots(config, online, settings))
     with Checkpoints(pathlib.Path(run_dir) / "checkpoints", create=False) as ckpt:
@@ -219,7 +219,7 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
 
     config.validate()
     run_dir = pathlib.Path(run_dir)
-    online = balance.make(config.controller)
+    online = env.make(config.controller)
     settings = config.settings()
     if not resume:
         rundir.prepare(run_dir, overwrite)
@@ -246,7 +246,7 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
             dynamic_ncols=True) as bar:
         if not resume:
             ckpt.save(0, _on_disk(robots, 0))
-        while cycle < config.max_cycles and (np.asarray(robots.status) == balance.RUNNING).any():
+        while cycle < config.max_cycles and (np.asarray(robots.status) == task.Verdict.RUNNING).any():
             n = min(config.chunk_cycles, config.max_cycles - cycle)
             n -= n % config.record_every
             if n == 0:
@@ -256,12 +256,12 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
             cycle += n
             status = np.asarray(robots.status)
             if cycle // config.checkpoint_every > (cycle - n) // config.checkpoint_every or cycle >= config.max_cycles \
-                    or (status != balance.RUNNING).all():
+                    or (status != task.Verdict.RUNNING).all():
                 ckpt.save(cycle, _on_disk(robots, cycle))
             bar.update(n)
             bar.set_postfix(target=f"{np.median(np.asarray(robots.target)) + 1:.0f}/{n_targets}",
-                            standing=f"{int(np.sum(status <= balance.COMPLETED))}/{len(status)}",
-                            done=int(np.sum(status == balance.COMPLETED)))
+                            standing=f"{int(np.sum(status <= task.Verdict.COMPLETED))}/{len(status)}",
+                            done=int(np.sum(status == task.Verdict.COMPLETED)))
     seconds = time.perf_counter() - t_start
     table = finish(run_dir, config, robots, settings, cycle)
     return Result(run_dir, config, robots, table, seconds, cycle - start)
@@ -274,7 +274,7 @@ SUMMARY_FIELDS = ("robot", "group", "status", "cycles", "sim_seconds", "sa_epoch
 
 
 def read_records(run_dir: str | pathlib.Path) -> dict[str, np.ndarray]:
-    """The trajectory samples of a run, ``[T, R, ...]`` per ``balance.Record`` field."""
+    """The trajectory samples of a run, ``[T, R, ...]`` per ``env.Record`` field."""
     paths = sorted((pathlib.Path(run_dir) / "records").glob("*.npz"))
     if not paths:
         return {}
@@ -282,7 +282,7 @@ def read_records(run_dir: str | pathlib.Path) -> dict[str, np.ndarray]:
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
-def closing_table(config: OnlineConfig, robots: balance.Robot, cycles: int) -> list[dict]:
+def closing_table(config: OnlineConfig, robots: env.Robot, cycles: int) -> list[dict]:
     """Per group: completed %, fell %, diverged %, timed out %, median cycles to finish, worst excursion."""
     status = np.asarray(robots.status)
     finished = np.asarray(robots.finished)
@@ -290,19 +290,19 @@ def closing_table(config: OnlineConfig, robots: balance.Robot, cycles: int) -> l
     table = []
     for g, (name, _, _) in enumerate(config.groups()):
         sl = slice(g * config.chains, (g + 1) * config.chains)
-        st, done = status[sl], status[sl] == balance.COMPLETED
+        st, done = status[sl], status[sl] == task.Verdict.COMPLETED
         table.append({
             "group": name, "robots": len(st),
-            "completed_pct": 100.0 * done.mean(), "fell_pct": 100.0 * (st == balance.FELL).mean(),
-            "diverged_pct": 100.0 * (st == balance.DIVERGED).mean(),
-            "timeout_pct": 100.0 * (st == balance.RUNNING).mean(),
+            "completed_pct": 100.0 * done.mean(), "fell_pct": 100.0 * (st == task.Verdict.FELL).mean(),
+            "diverged_pct": 100.0 * (st == task.Verdict.DIVERGED).mean(),
+            "timeout_pct": 100.0 * (st == task.Verdict.RUNNING).mean(),
             "median_cycles": float(np.median(finished[sl][done])) if done.any() else float("nan"),
             "worst_excursion_m": float(worst[sl].max()),
             "cycles_run": cycles})
     return table
 
 
-def finish(run_dir: pathlib.Path, config: OnlineConfig, robots: balance.Robot, settings: balance.Settings,
+def finish(run_dir: pathlib.Path, config: OnlineConfig, robots: env.Robot, settings: task.Settings,
            cycles: int) -> list[dict]:
     """Writes summary.csv, groups.csv, trajectory.npz, buffer.npz and the figures; returns the closing table."""
     r = jax.tree.map(np.asarray, robots._replace(data=None, chain=robots.chain._replace(key=None)))
@@ -312,7 +312,7 @@ def finish(run_dir: pathlib.Path, config: OnlineConfig, robots: balance.Robot, s
         w.writerow(SUMMARY_FIELDS)
         for i, name in enumerate(names):
             ran = r.finished[i] if r.finished[i] >= 0 else cycles
-            w.writerow([i, name, balance.STATUS_NAMES[r.status[i]], int(ran), f"{ran * DT:.3f}",
+            w.writerow([i, name, task.Verdict(r.status[i]).label, int(ran), f"{ran * DT:.3f}",
                         int(r.chain.epoch[i]), f"{r.worst_excursion[i]:.5f}",
                         int(r.target[i]) + int(r.learned[i]), int(min(r.buffer.count[i], r.buffer.x.shape[1])),
                         f"{sa.acceptance_rate(r.chain.worse_accepted[i], r.chain.worse[i]):.3f}"])

@@ -1,0 +1,120 @@
+"""The one batch runner: a batch of chains (or robots) sharded over the local devices, in blocks.
+
+A per-block function ``block_fn(state, inputs, n) -> (state, outputs)`` runs
+``n`` steps (``n`` static) of a batch whose state leaves carry the batch axis at
+``axis``; its outputs carry it at ``axis + 1`` (a leading time axis from
+``lax.scan``).  ``make_batch`` shards that axis over the local devices with
+``jax.shard_map`` (the most devices that divide the batch, so a prime count runs
+on one) and, where a device's share is a multiple of ``block`` and larger, runs
+it in blocks of ``block`` one after another (``lax.map``), each block through
+all ``n`` steps, so its working set stays in cache.  The layouts in use:
+
+- the offline engine: state ``[S, C, ...]`` (settings × chains), ``axis=1``,
+  settings ``[S]`` replicated (``inputs_axis=None``);
+- the online loop: robots ``[R, ...]``, ``axis=0``, per-robot settings
+  ``[R, ...]`` (``inputs_axis=0``, sharded and blocked with the robots);
+- the baselines: chains ``[C, ...]``, ``axis=0``, hyperparameters replicated.
+
+Neither the device count nor the blocking changes a member's result: both only
+move data; every member runs the same per-member program.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+AXIS = "batch"  # the mesh axis the batch is sharded over
+
+BlockFn = Callable[[Any, Any, int], tuple[Any, Any]]
+
+
+def device_count_for(n: int, devices=None) -> int:
+    """How many devices share a batch of ``n``: the most that divide it evenly."""
+    count = len(jax.local_devices() if devices is None else devices)
+    return max(d for d in range(1, count + 1) if n % d == 0)
+
+
+def blocks(x: jax.Array, n: int, axis: int) -> jax.Array:
+    """Splits ``axis`` (size B) into ``n`` blocks, block axis first: ``[..., B, ...]`` → ``[n, ..., B / n, ...]``."""
+    x = x.reshape(*x.shape[:axis], n, x.shape[axis] // n, *x.shape[axis + 1:])
+    return jnp.moveaxis(x, axis, 0)
+
+
+def unblocks(x: jax.Array, axis: int) -> jax.Array:
+    """Inverse of ``blocks`` for a leaf whose batch axis is ``axis`` once the block axis is gone."""
+    x = jnp.moveaxis(x, 0, axis)
+    return x.reshape(*x.shape[:axis], x.shape[axis] * x.shape[axis + 1], *x.shape[axis + 2:])
+
+
+def _size(tree, axis: int) -> int:
+    return jax.tree.leaves(tree)[0].shape[axis]
+
+
+class Batch(NamedTuple):
+    """``run(state, inputs, n) -> (state, outputs)``, ``n`` static; ``place(state, inputs)``: both
+    put on the devices as ``run`` expects them (``run`` does it too; a placed input costs it nothing)."""
+
+    run: Callable[[Any, Any, int], tuple[Any, Any]]
+    place: Callable[[Any, Any], tuple[Any, Any]]
+
+
+def make_batch(block_fn: BlockFn, axis: int = 0, inputs_axis: int | None = None, block: int | None = None,
+               max_devices: int | None = None, check_vma: bool = True) -> Batch:
+    """``block_fn`` over the whole batch, sharded over the local devices and run in blocks.
+
+    Args:
+      block_fn: ``(state, inputs, n) -> (state, outputs)`` for one block of the batch.
+      axis: the batch axis of the state's leaves (outputs: ``axis + 1``).
+      inputs_axis: the batch axis of the inputs' leaves; None: every block sees all the inputs.
+      block: members per block (None: one block per device).
+      max_devices: use at most this many local devices (evosax's CMA_ES hangs on two).
+      check_vma: ``jax.shard_map``'s check; off where a leaf no member changes
+        comes out (nothing here communicates across devices).
+
+    One compilation per ``n`` and device count; the inputs are placed as the
+    program expects them, so a call never recompiles for their placement.
+    """
+    devices = jax.local_devices()[:max_devices]
+    out_axis = axis + 1
+
+    def run_local(state, inputs, n):
+        size = _size(state, axis)
+        count = size // block if block is not None and size > block and size % block == 0 else 1
+        if count == 1:
+            return block_fn(state, inputs, n)
+        split = lambda tree, a: jax.tree.map(lambda x: blocks(x, count, a), tree)
+        if inputs_axis is None:
+            out = jax.lax.map(lambda st: block_fn(st, inputs, n), split(state, axis))
+        else:
+            out = jax.lax.map(lambda a: block_fn(*a, n), (split(state, axis), split(inputs, inputs_axis)))
+        state, outputs = out
+        return jax.tree.map(lambda x: unblocks(x, axis), state), jax.tree.map(lambda x: unblocks(x, out_axis), outputs)
+
+    def spec(a: int | None) -> jax.sharding.PartitionSpec:
+        return jax.sharding.PartitionSpec() if a is None else jax.sharding.PartitionSpec(*[None] * a, AXIS)
+
+    @functools.cache
+    def mesh_for(n_devices: int) -> jax.sharding.Mesh:
+        return jax.sharding.Mesh(np.array(devices[:n_devices]), (AXIS,))
+
+    @functools.cache
+    def compiled(n: int, n_devices: int):
+        return jax.jit(jax.shard_map(functools.partial(run_local, n=n), mesh=mesh_for(n_devices), check_vma=check_vma,
+                                     in_specs=(spec(axis), spec(inputs_axis)), out_specs=(spec(axis), spec(out_axis))))
+
+    def place(state, inputs):
+        mesh = mesh_for(device_count_for(_size(state, axis), devices))
+        return (jax.device_put(state, jax.sharding.NamedSharding(mesh, spec(axis))),
+                jax.device_put(inputs, jax.sharding.NamedSharding(mesh, spec(inputs_axis))))
+
+    def run(state, inputs, n: int):
+        # Placing the inputs as the program expects them keeps one compilation per shape.
+        fn = compiled(int(n), device_count_for(_size(state, axis), devices))
+        return fn(*place(state, inputs))
+
+    return Batch(run=run, place=place)

@@ -1,0 +1,237 @@
+"""The online environment (Algorithms 3-5 in MJX): ``init`` / ``step`` over a robot's state, as in Playground.
+
+One control cycle of one robot (``Env.step``; the batch is ``vmap``-ped):
+
+1. observe (``observe.Observer``) and judge the state the last physics step
+   left (``task.support``: the fall rule);
+2. Algorithm 3: learn the current target once (``task.learn``); store the pair
+   (Algorithm 4, ``task.push``);
+3. Algorithm 5 moves the support ankles' offsets (``task.ankle_rule``, single
+   support only); every set-point ramps toward its goal by at most Δc
+   (``task.ramp``); the target advances to the next posture (never past the
+   last) once learned and reached: the paper's staircase, each step ramped;
+4. one physics step (``mjx.step``, position actuators at the set-points), and
+   the verdict (``task.verdict``).
+
+A robot that is no longer running is frozen: its state never changes again, and
+nothing of it reaches the other robots of the batch.  ``make`` batches the
+robots with the engine's one batch runner (``runner.make_batch``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from mujoco import mjx
+
+from mjx_biped.engine import runner, sa
+from mjx_biped.robot import kinematics, model
+from mjx_biped.robot.perturbation import Overrides
+from mjx_biped.tasks.online import task
+from mjx_biped.tasks.online.observe import N_INPUTS, Observer
+from mjx_biped.tasks.online.task import Buffer, Controller, Settings, Verdict
+
+
+class Robot(NamedTuple):
+    """State of one robot: physics, networks, set-points, verdict."""
+
+    data: mjx.Data
+    chain: sa.ChainState  # the eight networks' parameters, as one SA chain
+    command: jax.Array  # [16] joint set-points (actuator targets)
+    balance: jax.Array  # [2] Algorithm 5 offsets of the support foot's ankles (pitch, roll)
+    accepted: jax.Array  # [8] last accepted network outputs
+    target: jax.Array  # index of the current target posture
+    learned: jax.Array  # the current target has been learned (its outputs accepted)
+    error: jax.Array  # error of the accepted outputs when they were learned (Algorithm 3)
+    cycle: jax.Array  # control cycles run
+    status: jax.Array  # a task.Verdict
+    finished: jax.Array  # cycle at which it stopped running (-1 while running)
+    outside: jax.Array  # consecutive cycles with the COM outside the support
+    unsupported: jax.Array  # consecutive cycles with the left foot unloaded
+    settled: jax.Array  # consecutive cycles at the final posture
+    worst_excursion: jax.Array  # max over single-support cycles of max(|x|,|y|) − 0.085 (m)
+    buffer: Buffer
+
+
+class Record(NamedTuple):
+    """One trajectory sample of one robot (every ``record_every`` cycles)."""
+
+    cycle: jax.Array
+    com: jax.Array  # [2] ground COM in the left sole frame
+    cop: jax.Array  # [2] centre of pressure of the 8 sensors, left sole frame
+    loads: jax.Array  # [2] left and right foot loads, shares of the body weight
+    output: jax.Array  # [8] accepted network outputs
+    target: jax.Array  # [8] the networks' targets
+    joints: jax.Array  # [16] joint positions
+    root: jax.Array  # [7] free-joint position and quaternion (with ``joints``, the whole qpos)
+    command: jax.Array  # [16] set-points
+    error: jax.Array
+    status: jax.Array
+    target_index: jax.Array
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Env:
+    """One robot's environment: the model, resolved once, and the networks' SA kernel.
+
+    Attributes:
+      controller: the static configuration.
+      mx: the nominal MJX model (``overrides`` perturbs it per robot).
+      overrides: floor tilt and added mass, applied per robot.
+      observer: reads an ``Observation``.
+      com: kinematic COM, left foot support (``kinematics.make_com``).
+      lean: ``[2, 2]`` ``task.lean_directions``.
+      energy: ``task.energy`` of these networks and this ``com``: ``energy(params, task)``.
+      kernel: the SA kernel over ``energy``.
+      root_z0: the root's starting height (m).
+    """
+
+    controller: Controller
+    mx: mjx.Model
+    overrides: Overrides
+    observer: Observer
+    com: task.Com
+    lean: jax.Array
+    energy: sa.Energy
+    kernel: sa.Kernel
+    root_z0: float
+
+    @classmethod
+    def of(cls, controller: Controller, m: mujoco.MjModel) -> Env:
+        com = kinematics.make_com(m, "left")
+        energy = functools.partial(task.energy, controller.mlp, com)
+        return cls(controller=controller, mx=mjx.put_model(m, impl="jax"), overrides=Overrides.of(m),
+                   observer=Observer.of(m), com=com, lean=jnp.asarray(task.lean_directions(m)), energy=energy,
+                   kernel=sa.make_kernel(sa.Config(n_params=controller.n_params, k=controller.k), energy),
+                   root_z0=float(m.qpos0[2]))
+
+    def outputs(self, params: jax.Array, x: jax.Array) -> jax.Array:
+        return task.outputs(self.controller.mlp, params, x)
+
+    def task_for(self, robot: Robot, obs, single, settings: Settings) -> task.Task:
+        """The energy's data for the robot's current target."""
+        target = settings.motion[robot.target]
+        return task.task_for(self.observer.inputs(obs, target), target, robot.balance, obs, single,
+                             self.observer.biped.moving_dof, self.com, settings.sa.task)
+
+    def init(self, key: jax.Array, settings: Settings) -> Robot:
+        """A robot at rest at the model's initial pose, its networks drawn from LimitsW."""
+        mxr = self.overrides.apply(self.mx, settings.perturbation)
+        d = mjx.forward(mxr, mjx.make_data(mxr))
+        c = self.controller
+        command = jnp.zeros(len(model.JOINT_NAMES), jnp.float32)
+        zero = jnp.int32(0)
+        robot = Robot(
+            data=d, chain=None, command=command, balance=jnp.zeros(2, jnp.float32),
+            accepted=command[task.NET_JOINT], target=zero,
+            learned=jnp.bool_(False), error=jnp.float32(jnp.inf), cycle=zero, status=jnp.int32(Verdict.RUNNING),
+            finished=jnp.int32(-1), outside=zero, unsupported=zero, settled=zero,
+            worst_excursion=jnp.float32(-model.SUPPORT_HALF_SIZE),
+            buffer=Buffer(x=jnp.zeros((c.buffer_size, N_INPUTS), jnp.float32),
+                          y=jnp.zeros((c.buffer_size, len(task.NET_JOINTS)), jnp.float32), count=zero))
+        obs = self.observer(mxr, d)
+        t = self.task_for(robot, obs, self.observer.single_support(obs, c.min_support_load), settings)
+        keys = jax.random.split(jax.random.fold_in(key, 2 ** 32 - 1), len(task.NET_JOINTS))
+        params0 = jax.vmap(lambda k: c.mlp.init(k, settings.sa.task.limits_w))(keys).reshape(-1)
+        return robot._replace(chain=self.kernel.init(key, params0, settings.sa._replace(task=t)))
+
+    def step(self, robot: Robot, settings: Settings) -> Robot:
+        """One control cycle (the module docstring's 1-4)."""
+        c = self.controller
+        mxr = self.overrides.apply(self.mx, settings.perturbation)
+        obs = self.observer(mxr, robot.data)
+        single = self.observer.single_support(obs, c.min_support_load)
+        right_loaded = ~single
+        fall = task.support(obs, right_loaded, robot.outside, robot.unsupported, c, self.observer.weight,
+                            self.root_z0)
+        worst = jnp.where(right_loaded, robot.worst_excursion,
+                          jnp.maximum(robot.worst_excursion, kinematics.excursion(obs.com)))
+        # Algorithm 3: learn the current target once (Algorithm 4 keeps the pair); then the physics moves to it.
+        t = self.task_for(robot, obs, single, settings)
+        chain, learned_now = task.learn(self.kernel.step, self.energy, robot.chain, robot.learned, t, settings)
+        out = self.outputs(chain.params, t.x)
+        accepted = jnp.where(learned_now, out, robot.accepted)
+        learned = robot.learned | learned_now
+        dc = settings.delta_c
+        running = robot.status == Verdict.RUNNING
+        buffer = task.push(robot.buffer, t.x, out, running & learned_now)
+        # Algorithm 5 moves the support ankles' offsets; every set-point ramps by at most Δc.
+        balance = robot.balance + jnp.where(right_loaded, 0.0, task.ankle_rule(
+            obs.sensors[:4], self.lean, settings.ankle_gain * dc, settings.ankle_deadband,
+            c.min_support_load * self.observer.weight))
+        goal = task.goal(settings.motion[robot.target][self.observer.biped.moving_dof], accepted, balance)
+        command = task.ramp(robot.command, goal, dc)
+        reached = learned & task.reached(goal, command)
+        advance = reached & (robot.target < settings.motion.shape[0] - 1)
+        # Physics.
+        b = self.observer.biped
+        d = mjx.step(mxr, robot.data.replace(ctrl=robot.data.ctrl.at[b.actuator_ids].set(command)))
+        finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
+        settled = jnp.where(reached & ~advance, robot.settled + 1, 0)  # at the last target
+        status = task.verdict(finite, fall.fell, settled, c.settle)
+        cycle = robot.cycle + 1
+        new = Robot(
+            data=jax.tree.map(lambda a, b_: jnp.where(finite, a, b_), d, robot.data),
+            chain=chain, command=command, balance=balance, accepted=accepted,
+            target=robot.target + advance.astype(jnp.int32), learned=learned & ~advance,
+            error=jnp.where(learned_now, chain.energy, robot.error), cycle=cycle, status=status,
+            finished=jnp.where(status != Verdict.RUNNING, cycle, -1), outside=fall.outside,
+            unsupported=fall.unsupported, settled=settled, worst_excursion=worst, buffer=None)
+        # Freeze a robot that no longer runs; the buffer is left out of the select (it is
+        # written in place above, only while running), which would copy it every cycle.
+        frozen = jax.tree.map(lambda a, b_: jnp.where(running, a, b_), new, robot._replace(buffer=None))
+        return frozen._replace(buffer=buffer)
+
+    def record(self, robot: Robot, settings: Settings) -> Record:
+        """The trajectory sample of ``robot``."""
+        obs = self.observer(self.overrides.apply(self.mx, settings.perturbation), robot.data)
+        return Record(cycle=robot.cycle, com=obs.com, cop=obs.cop, loads=obs.loads / self.observer.weight,
+                      output=robot.accepted, target=settings.motion[robot.target][task.NET_SLOT],
+                      joints=obs.joints, root=robot.data.qpos[:7], command=robot.command, error=robot.error,
+                      status=robot.status, target_index=robot.target)
+
+
+class Online(NamedTuple):
+    """The compiled pieces: ``init(keys [R], settings [R]) -> Robot [R]``;
+    ``run(robots, settings, n_cycles) -> (robots, Record [n/record_every, R])``."""
+
+    init: Callable[..., Robot]
+    run: Callable[..., tuple[Robot, Record]]
+    step: Callable[[Robot, Settings], Robot]  # one cycle of one robot
+    energy: Callable[[jax.Array, task.Task], jax.Array]
+    outputs: Callable[[jax.Array, jax.Array], jax.Array]  # (params [P], x [..., 44]) -> [..., 8]
+
+
+@functools.cache
+def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
+    """Builds (once per controller) the online loop over robots; the motion comes with the ``Settings``.
+
+    The robots (and their settings) are sharded over the local devices, a
+    device running them in blocks of ``controller.robot_block``.
+    """
+    env = Env.of(controller, model.load() if m is None else m)
+    batched_step, batched_record = jax.vmap(env.step), jax.vmap(env.record)
+
+    def run_block(robots, settings, n_cycles):
+        def inner(r, _):
+            return batched_step(r, settings), None
+
+        def outer(r, _):
+            r = jax.lax.scan(inner, r, None, length=controller.record_every)[0]
+            return r, batched_record(r, settings)
+
+        return jax.lax.scan(outer, robots, None, length=n_cycles // controller.record_every)
+
+    batch = runner.make_batch(run_block, axis=0, inputs_axis=0, block=controller.robot_block, check_vma=False)
+
+    def run(robots: Robot, settings: Settings, n_cycles: int):
+        if n_cycles % controller.record_every:
+            raise ValueError(f"n_cycles must be a multiple of record_every={controller.record_every}")
+        return batch.run(robots, settings, n_cycles)
+
+    return Online(init=jax.jit(jax.vmap(env.init)), run=run, step=env.step, energy=env.energy, outputs=env.outputs)

@@ -1,0 +1,318 @@
+"""The online task's rules (Algorithms 3, 4, 5) as pure functions, and the verdicts.
+
+- Algorithm 3: eight joint networks (right hip pitch, right hip roll, left hip
+  pitch, left hip roll, left knee, right knee, left arm, right arm), each a
+  44 → H → 1 tanh MLP on the shared inputs (``observe``).  Each network's
+  error is ``α·|target − output| + β·cm`` (cm: distance of the COM of the
+  *commanded* posture — the target with the network joints replaced by their
+  outputs — from the left sole's centre, by ``kinematics`` for the nominal
+  robot with the support foot flat; in single support anchored to the
+  measurement: the measured ground COM plus the change the kinematics predicts
+  from the present joint positions to the commanded posture.  Without the
+  anchor the kinematic cm of the raised leg grows past what Δe allows — robots
+  stood balanced but stopped learning at targets 15–24 of 50).  The energy
+  annealed is the largest of the eight errors.  A target is learned once, when
+  it becomes current: while the error is above Δe, the networks are annealed
+  by ``sa.make_kernel``'s step (all eight networks are one parameter vector; a
+  proposal changes one weight), at most ``max_epochs`` SA epochs per cycle
+  (``learn``).  Every joint moves toward its set-point by at most Δc per cycle
+  (``ramp``).
+- Algorithm 4: the pair (input, accepted output) of every learned target, whose
+  error is ≤ Δe, is kept in a ring buffer of fixed size per robot (``Buffer``).
+- Algorithm 5 (``ankle_rule``): in single support, the ankle joints of the
+  support (left) foot are nudged by ``ankle_gain``·Δc so as to move the foot's
+  centre of pressure toward its centre (the four sensors equal).  In double
+  support every ankle follows the reference: there the rule feeds back
+  positively (an ankle torque tilts its own foot, which shifts the load further
+  the same way) and the two feet fight; robots fell within 250 cycles with the
+  ankles driven to 0.2–0.5 rad.  A full-Δc nudge pumps the lightly damped sway
+  of the body on its ankle (period ≈ 0.9 s) until it tips; 0.1·Δc does not.
+
+Verdicts (``Verdict``): a robot *falls* if its root drops more than
+``height_drop`` below the start, or for more than ``grace`` consecutive cycles
+the left foot carries less than ``min_support_load`` of the body weight or the
+COM lies outside the support polygon (the left sole's square, or the box around
+both soles while the right foot is loaded).  It *completes* once the last
+target is learned and every set-point has reached its accepted output, and it
+then stands for ``settle`` cycles.  A robot whose physics goes non-finite is
+*diverged*.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from mjx_biped.engine import sa
+from mjx_biped.engine.mlp import MLP
+from mjx_biped.robot import kinematics, model
+from mjx_biped.robot.perturbation import Perturbation
+from mjx_biped.tasks.offline import objective
+from mjx_biped.tasks.online.observe import N_INPUTS, Observation
+
+NET_JOINTS = ("right_hip_pitch", "right_hip_roll", "left_hip_pitch", "left_hip_roll",
+              "left_knee", "right_knee", "left_shoulder_roll", "right_shoulder_roll")
+SUPPORT_ANKLES = ("left_ankle_pitch", "left_ankle_roll")  # Algorithm 5 drives these
+NET_SLOT = np.array([model.DOF_NAMES.index(n) for n in NET_JOINTS])  # in the 20-vector
+NET_JOINT = np.array([model.JOINT_NAMES.index(n) for n in NET_JOINTS])  # among the 16 joints
+ANKLE_SLOT = np.array([model.DOF_NAMES.index(n) for n in SUPPORT_ANKLES])
+ANKLE_JOINT = np.array([model.JOINT_NAMES.index(n) for n in SUPPORT_ANKLES])
+
+
+class Verdict(enum.IntEnum):
+    """A robot's status; the values are stored in run directories (``summary.csv``, checkpoints)."""
+
+    RUNNING = 0
+    COMPLETED = 1
+    FELL = 2
+    DIVERGED = 3
+
+    @property
+    def label(self) -> str:
+        """As tables write it: ``running``, ``completed``, ``fell``, ``diverged``."""
+        return self.name.lower()
+
+
+@dataclasses.dataclass(frozen=True)
+class Controller:
+    """Static configuration of the online loop (shapes, loop bounds, verdict thresholds).
+
+    Attributes:
+      hidden: hidden widths of each joint network (44 → hidden → 1).
+      k: K, proposals per SA epoch.
+      record_every: cycles between two trajectory samples.
+      robot_block: a device runs its robots in blocks of this many (MJX with
+        two host devices deadlocks at batches of 256, DESIGN.md §4).
+      buffer_size: Algorithm 4 pairs kept per robot (a ring).
+      height_drop: a root this far (m) below its start has fallen.
+      min_support_load: share of the body weight below which the left foot has lost contact.
+      grace: cycles the support may be lost or the COM outside before a fall.
+      settle: cycles a robot stands at the final posture before it has completed.
+    """
+
+    hidden: tuple[int, ...] = (20,)
+    k: int = 100
+    record_every: int = 25
+    robot_block: int = 64
+    buffer_size: int = 1024
+    height_drop: float = 0.15
+    min_support_load: float = 0.05
+    grace: int = 62
+    settle: int = 125
+
+    @property
+    def mlp(self) -> MLP:
+        return MLP((N_INPUTS, *self.hidden, 1))
+
+    @property
+    def n_params(self) -> int:
+        return len(NET_JOINTS) * self.mlp.n_params
+
+
+class Settings(NamedTuple):
+    """What may differ per robot (traced; leading robot axis when batched).
+
+    Attributes:
+      sa: the SA settings; ``target_energy`` is Δe, ``task`` the ``objective.Weights`` (α, β, LimitsW).
+      delta_c: Δc, the most a set-point moves per cycle (rad; paper: 0.00007).
+      max_epochs: cap on SA epochs (the paper's "epochs") per control cycle;
+        0 drives the motion with fixed networks: their outputs are always
+        accepted, learned or not.
+      ankle_gain: Algorithm 5's nudge per cycle, as a share of Δc.
+      ankle_deadband: Algorithm 5 leaves an ankle alone while the foot's centre
+        of pressure is within this share of the half-foot from its centre.
+      perturbation: floor tilt and added mass.
+      motion: ``[N, 20]`` the target postures (``motion.py``); N is a static shape.
+    """
+
+    sa: sa.Settings
+    delta_c: jax.Array
+    max_epochs: jax.Array
+    ankle_gain: jax.Array
+    ankle_deadband: jax.Array
+    perturbation: Perturbation
+    motion: jax.Array
+
+
+class Task(NamedTuple):
+    """The energy's data for one cycle: what ``sa`` passes to ``energy`` as ``task``."""
+
+    x: jax.Array  # [44] network inputs
+    target: jax.Array  # [20] target posture, support ankles with Algorithm 5's offsets
+    com_offset: jax.Array  # [2] single support: measured ground COM − kinematic COM of the present joints; else 0
+    weights: objective.Weights
+
+
+class Buffer(NamedTuple):
+    """Algorithm 4's store: the last ``size`` (input, output) pairs with error ≤ Δe."""
+
+    x: jax.Array  # [B, 44]
+    y: jax.Array  # [B, 8]
+    count: jax.Array  # pairs pushed so far (the ring's write position is count % B)
+
+
+Com = Callable[[jax.Array], jax.Array]  # kinematics.make_com: posture [20] -> COM [3], left sole frame
+
+
+def outputs(mlp: MLP, params: jax.Array, x: jax.Array) -> jax.Array:
+    """The eight networks' outputs ``[..., 8]`` for inputs ``x [..., 44]``; ``params [P]`` holds all eight."""
+    nets = params.reshape(len(NET_JOINTS), mlp.n_params)
+    return jax.vmap(mlp.apply, in_axes=(0, None), out_axes=-1)(nets, x)[..., 0, :]
+
+
+def energy(mlp: MLP, com: Com, params: jax.Array, task: Task) -> jax.Array:
+    """Algorithm 3's error, the largest over the networks: ``α·max|target − output| + β·cm``."""
+    out = outputs(mlp, params, task.x)
+    posture = task.target.at[NET_SLOT].set(out)
+    cm = jnp.sqrt(jnp.sum((com(posture)[:2] + task.com_offset) ** 2))
+    w = task.weights
+    return w.alpha * jnp.max(jnp.abs(task.target[NET_SLOT] - out)) + w.beta * cm
+
+
+def task_for(x: jax.Array, target: jax.Array, balance: jax.Array, obs: Observation, single: jax.Array,
+             moving: np.ndarray, com: Com, weights: objective.Weights) -> Task:
+    """The energy's data: inputs ``x``, the target ``[20]`` with the ankles' ``balance``, the cm anchor.
+
+    ``single``: on the left foot alone (then cm is anchored to the measured COM);
+    ``moving``: ``[16]`` slots of the moving joints in the 20-vector.
+    """
+    present = jnp.zeros(len(model.DOF_NAMES), jnp.float32).at[moving].set(obs.joints)
+    offset = jnp.where(single, obs.com - com(present)[:2], 0.0)
+    # The commanded posture's support ankles carry Algorithm 5's offsets.
+    commanded = target.at[ANKLE_SLOT].add(balance)
+    return Task(x=x, target=commanded, com_offset=offset, weights=weights)
+
+
+def learn(step: Callable, energy_fn: sa.Energy, chain: sa.ChainState, learned: jax.Array, task: Task,
+          settings: Settings) -> tuple[sa.ChainState, jax.Array]:
+    """Algorithm 3's inner loop for a target not yet learned: anneal until the error is ≤ Δe or the cap.
+
+    Args:
+      step: the SA kernel's step (``sa.Kernel.step``) over ``energy_fn``.
+      energy_fn: ``energy(params, task)``.
+      chain: the networks as one SA chain.
+      learned: whether the current target is learned already (then nothing runs).
+
+    Returns:
+      ``(chain, learned_now)``: at most ``max_epochs`` epochs later; ``learned_now``
+      if the target was learned in this cycle (its outputs, the best parameters, accepted).
+    """
+    delta_e = settings.sa.target_energy
+    pending = ~learned
+    s_cycle = settings.sa._replace(task=task)
+    e = energy_fn(chain.params, task)
+    start = chain._replace(energy=e, best_params=chain.params, best_energy=e)
+
+    def cond(c):
+        ch, n = c
+        return pending & (ch.best_energy > delta_e) & (n < settings.max_epochs)
+
+    new, _ = jax.lax.while_loop(cond, lambda c: (step(c[0], s_cycle)[0], c[1] + 1), (start, jnp.int32(0)))
+    # With max_epochs = 0 (driving fixed networks) the outputs are taken as they are.
+    learned_now = pending & ((new.best_energy <= delta_e) | (settings.max_epochs == 0))
+    new = new._replace(params=jnp.where(learned_now, new.best_params, new.params),
+                       energy=jnp.where(learned_now, new.best_energy, new.energy))
+    return jax.tree.map(lambda a, b: jnp.where(pending, a, b), new, chain), learned_now
+
+
+def push(buffer: Buffer, x: jax.Array, y: jax.Array, on: jax.Array) -> Buffer:
+    """Algorithm 4: writes the pair ``(x, y)`` at the ring's position if ``on``."""
+    slot = buffer.count % buffer.x.shape[0]
+    return Buffer(x=buffer.x.at[slot].set(jnp.where(on, x, buffer.x[slot])),
+                  y=buffer.y.at[slot].set(jnp.where(on, y, buffer.y[slot])), count=buffer.count + on)
+
+
+def lean_directions(m: mujoco.MjModel) -> np.ndarray:
+    """``[2, 2]``: which way (x, y) a positive rotation of each support ankle moves the COM over the foot.
+
+    Read off the kinematics (the sign of the COM's derivative in that foot's
+    sole frame at position 0), so Algorithm 5 follows the model's joint axes.
+    """
+    out = []
+    for name in SUPPORT_ANKLES:
+        com = kinematics.make_com(m, name.split("_")[0])
+        x = np.zeros(len(model.DOF_NAMES), np.float32)
+        x[model.DOF_NAMES.index(name)] = 1e-2
+        d = np.asarray(com(jnp.asarray(x)) - com(jnp.zeros_like(jnp.asarray(x))))[:2]
+        out.append(np.where(np.abs(d) > 1e-3 * np.abs(d).max(), np.sign(d), 0.0))
+    return np.array(out, np.float32)
+
+
+def ankle_rule(sensors: jax.Array, lean: jax.Array, step: jax.Array, deadband: jax.Array,
+               min_load: float) -> jax.Array:
+    """Algorithm 5: the nudge ``[2]`` of the support ankles (``SUPPORT_ANKLES`` order).
+
+    Front (s1 + s2) against rear (s3 + s4) moves the pitch joint, left (s1 + s4)
+    against right (s2 + s3) the roll joint, each by ``step`` in the direction
+    that moves the COM toward the lighter side.
+
+    Args:
+      sensors: ``[4]`` loads of the support foot, s1 front-left, s2
+        front-right, s3 rear-right, s4 rear-left.
+      lean: ``[2, 2]`` from ``lean_directions``.
+      step: Δc, the nudge.
+      deadband: imbalances (as shares of the foot's load) up to this leave the joint alone.
+      min_load: a foot carrying less (N) is in the air: its ankles hold.
+    """
+    s1, s2, s3, s4 = sensors
+    total = s1 + s2 + s3 + s4
+    imbalance = jnp.stack([s1 + s2 - s3 - s4, s1 + s4 - s2 - s3]) / jnp.maximum(total, 1e-9)
+    toward_heavy = lean @ imbalance  # [2]: > 0 if a positive rotation moves the COM to the heavy side
+    move = (jnp.abs(toward_heavy) > deadband) & (total > min_load)
+    return jnp.where(move, -step * jnp.sign(toward_heavy), 0.0)
+
+
+def goal(posture: jax.Array, accepted: jax.Array, balance: jax.Array) -> jax.Array:
+    """``[16]`` set-points sought: the target ``posture [16]``, the networks' accepted outputs, the ankles' offsets."""
+    return posture.at[NET_JOINT].set(accepted).at[ANKLE_JOINT].add(balance)
+
+
+def ramp(command: jax.Array, goal: jax.Array, delta_c: jax.Array) -> jax.Array:
+    """Every set-point moves toward its goal by at most Δc."""
+    return command + jnp.clip(goal - command, -delta_c, delta_c)
+
+
+def reached(goal: jax.Array, command: jax.Array) -> jax.Array:
+    """The set-points are at the goal (the support ankles, which keep balancing, aside)."""
+    return jnp.max(jnp.abs(goal - command).at[ANKLE_JOINT].set(0.0)) <= 1e-6
+
+
+class Support(NamedTuple):
+    """The fall rule's counts after one cycle (Verdicts)."""
+
+    fell: jax.Array
+    outside: jax.Array  # consecutive cycles with the COM outside the support
+    unsupported: jax.Array  # consecutive cycles with the left foot unloaded
+
+
+def support(obs: Observation, right_loaded: jax.Array, outside: jax.Array, unsupported: jax.Array,
+            controller: Controller, weight: float, root_z0: float) -> Support:
+    """The fall rule on the state the last physics step left.
+
+    Args:
+      obs: the observation.
+      right_loaded: the right foot is loaded (the support is the box around both soles).
+      outside, unsupported: the counts so far.
+      weight: the robot's weight (N).
+      root_z0: the root's starting height (m).
+    """
+    h = model.SUPPORT_HALF_SIZE
+    lo = jnp.where(right_loaded, jnp.minimum(-h, obs.right_sole - h), -h)
+    hi = jnp.where(right_loaded, jnp.maximum(h, obs.right_sole + h), h)
+    n_outside = jnp.where(jnp.any((obs.com < lo) | (obs.com > hi)), outside + 1, 0)
+    n_unsupported = jnp.where(obs.loads[0] < controller.min_support_load * weight, unsupported + 1, 0)
+    fell = ((obs.root_height < root_z0 - controller.height_drop) | (n_outside > controller.grace)
+            | (n_unsupported > controller.grace))
+    return Support(fell=fell, outside=n_outside, unsupported=n_unsupported)
+
+
+def verdict(finite: jax.Array, fell: jax.Array, settled: jax.Array, settle: int) -> jax.Array:
+    """The status after a cycle: diverged (non-finite physics), fell, completed (settled), else running."""
+    return jnp.select([~finite, fell, settled >= settle],
+                      [Verdict.DIVERGED, Verdict.FELL, Verdict.COMPLETED], Verdict.RUNNING).astype(jnp.int32)
