@@ -33,7 +33,7 @@ from mjx_biped.engine import runner, sa
 from mjx_biped.robot import kinematics, model
 from mjx_biped.robot.perturbation import Overrides
 from mjx_biped.tasks.online import task
-from mjx_biped.tasks.online.observe import N_INPUTS, Observer
+from mjx_biped.tasks.online.observe import N_INPUTS, Observation, Observer
 from mjx_biped.tasks.online.task import Buffer, Controller, Settings, Verdict
 
 
@@ -113,7 +113,7 @@ class Env:
     def outputs(self, params: jax.Array, x: jax.Array) -> jax.Array:
         return task.outputs(self.controller.mlp, params, x)
 
-    def task_for(self, robot: Robot, obs, single, settings: Settings) -> task.Task:
+    def task_for(self, robot: Robot, obs: Observation, single: jax.Array, settings: Settings) -> task.Task:
         """The energy's data for the robot's current target."""
         target = settings.motion[robot.target]
         return task.task_for(self.observer.inputs(obs, target), target, robot.balance, obs, single,
