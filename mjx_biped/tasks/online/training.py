@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_biped.tasks.online import balance
+from mjx_biped.tasks.online import env, task
 from mjx_biped.engine import sa
 from mjx_biped.robot import motion, perturbation
 from mjx_biped.tasks.offline import objective
@@ -128,8 +128,8 @@ class OnlineConfig(JsonConfig):
             raise ConfigError(str(err)) from None
 
     @property
-    def controller(self) -> balance.Controller:
-        return balance.Controller(hidden=tuple(self.hidden), k=self.k, record_every=self.record_every)
+    def controller(self) -> task.Controller:
+        return task.Controller(hidden=tuple(self.hidden), k=self.k, record_every=self.record_every)
 
     def groups(self) -> list[tuple[str, float, float]]:
         """``(name, tilt_deg, added_mass)`` of each perturbation group."""
@@ -140,13 +140,13 @@ class OnlineConfig(JsonConfig):
             out.append((f"mass {self.added_mass:g} kg", 0.0, self.added_mass))
         return out
 
-    def settings(self) -> balance.Settings:
+    def settings(self) -> task.Settings:
         """Per-robot settings ``[R]``, groups one after another."""
         groups = self.groups()
         tilt = np.repeat([g[1] for g in groups], self.chains)
         mass = np.repeat([g[2] for g in groups], self.chains)
         n = len(tilt)
-        one = balance.Settings(
+        one = task.Settings(
             sa=sa.Settings(schedule=make_schedule(self.t0, self.delta_t, self.temp_var, self.delta_epoch, None),
                            limits_v=jnp.asarray(self.limits_v, jnp.float32), target_energy=jnp.float32(self.delta_e),
                            task=objective.make_weights(self.alpha, self.beta, self.limits_w)),
@@ -170,13 +170,13 @@ def flag(name: str) -> str:
 class Result(NamedTuple):
     run_dir: pathlib.Path
     config: OnlineConfig
-    robots: balance.Robot  # leaves [R, ...]
+    robots: env.Robot  # leaves [R, ...]
     table: list[dict]  # the closing table, one dict per group
     seconds: float
     cycles_run: int
 
 
-def init_robots(config: OnlineConfig, online: balance.Online, settings: balance.Settings) -> balance.Robot:
+def init_robots(config: OnlineConfig, online: env.Online, settings: task.Settings) -> env.Robot:
     keys = sa.chain_keys(config.seed, 1, settings.delta_c.shape[0])[0]
     return online.init(keys, settings)
 
@@ -197,8 +197,8 @@ def load_config(run_dir: pathlib.Path) -> OnlineConfig:
     return rundir.load_config(run_dir, OnlineConfig)
 
 
-def restore(run_dir: pathlib.Path, config: OnlineConfig, online: balance.Online,
-            settings: balance.Settings, step: int | None = None) -> tuple[balance.Robot, int]:
+def restore(run_dir: pathlib.Path, config: OnlineConfig, online: env.Online,
+            settings: task.Settings, step: int | None = None) -> tuple[env.Robot, int]:
     """The robots of checkpoint ``step`` (default: the latest) of a run, and its cycle."""
     abstract = jax.eval_shape(lambda: _on_disk(init_robots(config, online, settings), 0))
     with run_directory(run_dir).checkpoints(create=False) as ckpt:
@@ -214,9 +214,9 @@ def _chunk_rule(config: OnlineConfig) -> Callable[[int], int]:
     return chunk
 
 
-def _decided(robots: balance.Robot) -> bool:
+def _decided(robots: env.Robot) -> bool:
     """Every robot has a verdict (none is still running)."""
-    return not (np.asarray(robots.status) == balance.RUNNING).any()
+    return not (np.asarray(robots.status) == task.Verdict.RUNNING).any()
 
 
 def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False, overwrite: bool = False,
@@ -228,7 +228,7 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
     """
     config.validate()
     rd = run_directory(run_dir)
-    online = balance.make(config.controller)
+    online = env.make(config.controller)
     settings = config.settings()
     if resume:
         robots, cycle = restore(rd.path, config, online, settings)
@@ -242,11 +242,11 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
     records, = rd.logs
     n_targets = int(settings.motion.shape[1])
 
-    def postfix(robots: balance.Robot, _) -> dict:
+    def postfix(robots: env.Robot, _) -> dict:
         status = np.asarray(robots.status)
         return dict(target=f"{np.median(np.asarray(robots.target)) + 1:.0f}/{n_targets}",
-                    standing=f"{int(np.sum(status <= balance.COMPLETED))}/{len(status)}",
-                    done=int(np.sum(status == balance.COMPLETED)))
+                    standing=f"{int(np.sum(status <= task.Verdict.COMPLETED))}/{len(status)}",
+                    done=int(np.sum(status == task.Verdict.COMPLETED)))
 
     t_start = time.perf_counter()
     with rd.checkpoints() as ckpt, loop.progress_bar(config.max_cycles, cycle, "online", "cycle", postfix,
@@ -268,11 +268,11 @@ SUMMARY_FIELDS = ("robot", "group", "status", "cycles", "sim_seconds", "sa_epoch
 
 
 def read_records(run_dir: str | pathlib.Path) -> dict[str, np.ndarray]:
-    """The trajectory samples of a run, ``[T, R, ...]`` per ``balance.Record`` field."""
+    """The trajectory samples of a run, ``[T, R, ...]`` per ``env.Record`` field."""
     return rundir.NpzLog(pathlib.Path(run_dir) / "records").read()
 
 
-def closing_table(config: OnlineConfig, robots: balance.Robot, cycles: int) -> list[dict]:
+def closing_table(config: OnlineConfig, robots: env.Robot, cycles: int) -> list[dict]:
     """Per group: completed %, fell %, diverged %, timed out %, median cycles to finish, worst excursion."""
     status = np.asarray(robots.status)
     finished = np.asarray(robots.finished)
@@ -280,19 +280,19 @@ def closing_table(config: OnlineConfig, robots: balance.Robot, cycles: int) -> l
     table = []
     for g, (name, _, _) in enumerate(config.groups()):
         sl = slice(g * config.chains, (g + 1) * config.chains)
-        st, done = status[sl], status[sl] == balance.COMPLETED
+        st, done = status[sl], status[sl] == task.Verdict.COMPLETED
         table.append({
             "group": name, "robots": len(st),
-            "completed_pct": 100.0 * done.mean(), "fell_pct": 100.0 * (st == balance.FELL).mean(),
-            "diverged_pct": 100.0 * (st == balance.DIVERGED).mean(),
-            "timeout_pct": 100.0 * (st == balance.RUNNING).mean(),
+            "completed_pct": 100.0 * done.mean(), "fell_pct": 100.0 * (st == task.Verdict.FELL).mean(),
+            "diverged_pct": 100.0 * (st == task.Verdict.DIVERGED).mean(),
+            "timeout_pct": 100.0 * (st == task.Verdict.RUNNING).mean(),
             "median_cycles": float(np.median(finished[sl][done])) if done.any() else float("nan"),
             "worst_excursion_m": float(worst[sl].max()),
             "cycles_run": cycles})
     return table
 
 
-def finish(run_dir: pathlib.Path, config: OnlineConfig, robots: balance.Robot, settings: balance.Settings,
+def finish(run_dir: pathlib.Path, config: OnlineConfig, robots: env.Robot, settings: task.Settings,
            cycles: int) -> list[dict]:
     """Writes summary.csv, groups.csv, trajectory.npz, buffer.npz and the figures; returns the closing table."""
     r = jax.tree.map(np.asarray, robots._replace(data=None, chain=robots.chain._replace(key=None)))
@@ -300,7 +300,7 @@ def finish(run_dir: pathlib.Path, config: OnlineConfig, robots: balance.Robot, s
     rows = []
     for i, name in enumerate(names):
         ran = r.finished[i] if r.finished[i] >= 0 else cycles
-        rows.append([i, name, balance.STATUS_NAMES[r.status[i]], int(ran), f"{ran * DT:.3f}",
+        rows.append([i, name, task.Verdict(r.status[i]).label, int(ran), f"{ran * DT:.3f}",
                      int(r.chain.epoch[i]), f"{r.worst_excursion[i]:.5f}",
                      int(r.target[i]) + int(r.learned[i]), int(min(r.buffer.count[i], r.buffer.x.shape[1])),
                      f"{sa.acceptance_rate(r.chain.worse_accepted[i], r.chain.worse[i]):.3f}"])
