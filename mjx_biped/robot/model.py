@@ -55,6 +55,11 @@ COM_SENSOR = "com"
 # (half the side of the 17 cm square foot).
 SUPPORT_HALF_SIZE = 0.085
 
+# The paper's added mass: a sphere of radius 0.1 m fixed at the right hand (on the right forearm).
+LOADED_BODY = "right_radius"
+LOAD_SITE = "right_hand"
+SPHERE_RADIUS = 0.1
+
 
 @dataclasses.dataclass(frozen=True)
 class Biped:

@@ -27,11 +27,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from mjx_biped.robot.model import MODEL_PATH
+from mjx_biped.robot.model import LOAD_SITE, LOADED_BODY, MODEL_PATH, SPHERE_RADIUS
 
-LOADED_BODY = "right_radius"
-LOAD_SITE = "right_hand"
-SPHERE_RADIUS = 0.1
 # Paper: a 0.1 m sphere of the body's density (1000 kg/m^3): 4.189 kg.
 PAPER_ADDED_MASS = float(4.0 / 3.0 * np.pi * SPHERE_RADIUS ** 3 * 1000.0)
 PAPER_TILT = float(np.deg2rad(1.0))

@@ -51,13 +51,10 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mjx_biped.robot import model  # noqa: E402
+from mjx_biped.tasks.online.verdict import Verdict  # noqa: E402
 
-# Status codes of ``balance.STATUS_NAMES`` (not imported: balance pulls in JAX).
-STATUS_NAMES = ("running", "completed", "fell", "diverged")
 MAX_SECONDS = 20.0  # default cap on the video's length when ``every`` is not given
 HOLD_SECONDS = 1.0  # the last frame (the verdict) is held this long
-LOAD_SITE = "right_hand"  # perturbation.LOAD_SITE
-LOAD_RADIUS = 0.1  # perturbation.SPHERE_RADIUS
 KEYS = ("cycle", "root", "joints", "status", "group", "dt")
 OPTIONAL_KEYS = ("target_index",)
 
@@ -238,7 +235,7 @@ def render(run_dir: str | pathlib.Path, robot: int = 0, out: str | pathlib.Path 
     m.vis.global_.offwidth = max(m.vis.global_.offwidth, width)
     m.vis.global_.offheight = max(m.vis.global_.offheight, height)
     b = model.index(m)
-    load_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, LOAD_SITE)
+    load_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, model.LOAD_SITE)
     loaded = group.startswith("mass")  # online.OnlineConfig.groups() names the loaded group "mass <kg> kg"
     d = mujoco.MjData(m)
     cam = _camera(distance=3.2)
@@ -261,11 +258,11 @@ def render(run_dir: str | pathlib.Path, robot: int = 0, out: str | pathlib.Path 
             cam.lookat[:] = (qpos[0], qpos[1], 0.75)
             renderer.update_scene(d, camera=cam)
             if loaded:
-                _add_sphere(renderer.scene, d.site_xpos[load_site], LOAD_RADIUS)
+                _add_sphere(renderer.scene, d.site_xpos[load_site], model.SPHERE_RADIUS)
             frame = renderer.render()
             spent += time.perf_counter() - t0
             if draw_caption is not None:
-                st = STATUS_NAMES[int(status[i])] if 0 <= int(status[i]) < len(STATUS_NAMES) else str(status[i])
+                st = Verdict(int(status[i])).label if int(status[i]) in set(Verdict) else str(status[i])
                 target = f"  target {int(t['target_index'][i, robot])}" if "target_index" in t else ""
                 frame = draw_caption(frame, f"robot {robot} ({group})  t = {cycle[i] * dt:6.2f} s  {st}{target}")
             writer.append(frame)

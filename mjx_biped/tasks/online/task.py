@@ -41,7 +41,6 @@ then stands for ``settle`` cycles.  A robot whose physics goes non-finite is
 from __future__ import annotations
 
 import dataclasses
-import enum
 from typing import Callable, NamedTuple
 
 import jax
@@ -54,6 +53,7 @@ from mjx_biped.engine.mlp import MLP
 from mjx_biped.robot import kinematics, model
 from mjx_biped.robot.perturbation import Perturbation
 from mjx_biped.tasks.offline import objective
+from mjx_biped.tasks.online.verdict import Verdict
 from mjx_biped.tasks.online.observe import N_INPUTS, Observation
 
 NET_JOINTS = ("right_hip_pitch", "right_hip_roll", "left_hip_pitch", "left_hip_roll",
@@ -63,20 +63,6 @@ NET_SLOT = np.array([model.DOF_NAMES.index(n) for n in NET_JOINTS])  # in the 20
 NET_JOINT = np.array([model.JOINT_NAMES.index(n) for n in NET_JOINTS])  # among the 16 joints
 ANKLE_SLOT = np.array([model.DOF_NAMES.index(n) for n in SUPPORT_ANKLES])
 ANKLE_JOINT = np.array([model.JOINT_NAMES.index(n) for n in SUPPORT_ANKLES])
-
-
-class Verdict(enum.IntEnum):
-    """A robot's status; the values are stored in run directories (``summary.csv``, checkpoints)."""
-
-    RUNNING = 0
-    COMPLETED = 1
-    FELL = 2
-    DIVERGED = 3
-
-    @property
-    def label(self) -> str:
-        """As tables write it: ``running``, ``completed``, ``fell``, ``diverged``."""
-        return self.name.lower()
 
 
 @dataclasses.dataclass(frozen=True)
