@@ -85,9 +85,9 @@ class ChainState(NamedTuple):
         held (epochs run, from 1); -1 while not converged; 0 if at init.
       accepted, worse, worse_accepted: cumulative counts of accepted proposals,
         proposals that raised the energy, and those of them accepted.
-      t_scale: optional factor on the schedule's T for this chain (its rung on
-        a replica-exchange ladder, ``mjx_biped.engine.exchange``); None (the default)
-        runs every chain at the schedule's T.
+      t_scale: the factor on the schedule's T for this chain (its rung on a
+        replica-exchange ladder, ``mjx_biped.engine.exchange``); 1 (from ``init``)
+        runs the chain at the schedule's T.
     """
 
     params: jax.Array
@@ -101,7 +101,7 @@ class ChainState(NamedTuple):
     accepted: jax.Array
     worse: jax.Array
     worse_accepted: jax.Array
-    t_scale: jax.Array | None = None
+    t_scale: jax.Array
 
 
 class EpochInfo(NamedTuple):
@@ -185,7 +185,7 @@ def make_kernel(config: Config, energy: Energy, incremental: Incremental | None 
             params=params0, energy=e0, best_params=params0, best_energy=e0,
             temperature=temperature(zero, settings.schedule), epoch=zero, key=key,
             converged_epoch=jnp.where(e0 <= settings.target_energy, zero, jnp.int32(-1)),
-            accepted=zero, worse=zero, worse_accepted=zero,
+            accepted=zero, worse=zero, worse_accepted=zero, t_scale=jnp.ones((), e0.dtype),
         )
 
     def draws(key, limits_v, k=config.k):
@@ -201,9 +201,7 @@ def make_kernel(config: Config, energy: Energy, incremental: Incremental | None 
         return idx, step, jax.random.uniform(key_accept, (k,))
 
     def step(state: ChainState, settings: Settings) -> tuple[ChainState, EpochInfo]:
-        t = temperature(state.epoch, settings.schedule)
-        if state.t_scale is not None:
-            t = t * state.t_scale
+        t = temperature(state.epoch, settings.schedule) * state.t_scale
 
         def proposal(carry, draw):
             params, e, cache, best_params, best_e = carry

@@ -250,7 +250,7 @@ def auto_t0(config: RunConfig, runner: sa.Runner, state: sa.ChainState, settings
         if t <= 0:
             break
         keys = jax.vmap(jax.vmap(lambda k: jax.random.fold_in(k, PILOT_TAG - i)))(state.key)
-        _, info = runner.run(state._replace(key=keys, t_scale=None), config.settings(t0=t), n_epochs=1)
+        _, info = runner.run(state._replace(key=keys, t_scale=jnp.ones_like(state.t_scale)), config.settings(t0=t), n_epochs=1)
         worse = max(int(np.sum(info.worse)), 1)
         chi = min(max(float(np.sum(info.worse_accepted)) / worse, 0.5 / worse), 1 - 0.5 / worse)
         seen.append((math.log(t), logit(chi)))
