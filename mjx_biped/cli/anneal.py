@@ -19,16 +19,14 @@ import numpy as np
 from mjx_biped.engine import devices, sa
 from mjx_biped.tasks.offline import objective, training
 from mjx_biped.runs import rundir
-from mjx_biped.cli.args import Parser, pair, widths
+from mjx_biped.cli.args import Parser, add_arguments
 from mjx_biped.runs.checkpoint import CheckpointError
 
-DEFAULTS = training.RunConfig()
+TITLES = {"run": "run", "sa": "annealing (paper symbols; paper values are the defaults)",
+          "beyond": "beyond the paper"}
 
-# Options that may differ when resuming: how far to go, and how often to report
-# and save (neither changes the result).
-RESUMABLE = {"epochs", "chunk_epochs", "checkpoint_every"}
+
 def parser() -> argparse.ArgumentParser:
-    d = DEFAULTS
     p = Parser(
         prog="python -m mjx_biped.anneal",
         description="Offline simulated-annealing training (Algorithm 2) of the 20-input/20-output MLP "
@@ -37,52 +35,16 @@ def parser() -> argparse.ArgumentParser:
                     "checkpoints (orbax) and per-epoch metrics go to the run directory.",
         epilog="Ranges take '=' when they start with a minus: --limits-v=-0.1,0.1. "
                "Bad input prints one line and exits with code 2.")
-    g = p.add_argument_group("run")
-    g.add_argument("--chains", type=int, default=None, help=f"independent annealing chains (default {d.chains})")
-    g.add_argument("--epochs", type=int, default=None, help=f"epochs in total; on --resume, how far to continue (default {d.epochs})")
-    g.add_argument("--seed", type=int, default=None, help=f"root PRNG seed (default {d.seed})")
+    g = add_arguments(p, training.RunConfig, TITLES)["run"]
     g.add_argument("--run-dir", type=pathlib.Path, default=None, help="run directory (default runs/anneal-<UTC time>)")
     g.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its latest checkpoint")
     g.add_argument("--overwrite", action="store_true", help="replace a non-empty --run-dir")
-    g.add_argument("--chunk-epochs", type=int, default=None, help=f"epochs per compiled chunk: progress-bar granularity (default {d.chunk_epochs})")
-    g.add_argument("--checkpoint-every", type=int, default=None, help=f"epochs between orbax checkpoints, saved at chunk ends (default {d.checkpoint_every})")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
-    h = p.add_argument_group("annealing (paper symbols; paper values are the defaults)")
-    h.add_argument("--T0", dest="t0", type=float, default=None, help=f"T, initial temperature (default {d.t0:g})")
-    h.add_argument("--delta-t", type=float, default=None, help=f"DeltaT, cooling factor in (0, 1], applied every TempVar epochs (default {d.delta_t})")
-    h.add_argument("--temp-var", type=int, default=None, help=f"TempVar, epochs between coolings (default {d.temp_var})")
-    h.add_argument("--delta-epoch", type=int, default=None, help=f"DeltaEpoch, epochs between reheats; 0 = never reheat (default {d.delta_epoch})")
-    h.add_argument("--reheat-T", dest="t_reheat", type=float, default=None, help="temperature a reheat restores (default: T0)")
-    h.add_argument("--limits-w", type=pair, default=None, help=f"LimitsW 'LOW,HIGH', initial weight range (default {','.join(map(str, d.limits_w))})")
-    h.add_argument("--limits-v", type=pair, default=None, help=f"LimitsV 'LOW,HIGH', range of one proposal step (default {','.join(map(str, d.limits_v))})")
-    h.add_argument("-K", dest="k", type=int, default=None, help=f"K, proposals per epoch (default {d.k})")
-    h.add_argument("--block", action="store_const", const=True, default=None, help="block proposal: perturb K distinct parameters at once (default: one)")
-    h.add_argument("--greedy", action="store_const", const=True, default=None, help="accept only improvements (T = 0): the paper's 'without SA' baseline")
-    h.add_argument("--alpha", type=float, default=None, help=f"alpha, weight of error_equal in Eq. 3 (default {d.alpha})")
-    h.add_argument("--beta", type=float, default=None, help=f"beta, weight of error_cm in Eq. 3 (default {d.beta})")
-    h.add_argument("--hidden", type=widths, default=None, help=f"hidden-layer widths, e.g. '20' or '32,32' (default {','.join(map(str, d.hidden))})")
-    h.add_argument("--target-energy", type=float, default=None, help=f"convergence threshold: a chain has converged at the first epoch its best energy is <= this (default {d.target_energy})")
-    b = p.add_argument_group("beyond the paper")
-    b.add_argument("--auto-T0", dest="t0_acceptance", type=float, default=None, metavar="SHARE",
-                   help="choose T0 so that this share (e.g. 0.8) of worse proposals is accepted at the start, "
-                        "measured on proposals sampled from each chain's initial parameters (overrides --T0)")
-    b.add_argument("--auto-T0-samples", dest="t0_samples", type=int, default=None, metavar="N",
-                   help=f"proposals sampled per chain for --auto-T0 (default {d.t0_samples})")
-    b.add_argument("--auto-T0-pilots", dest="t0_pilots", type=int, default=None, metavar="N",
-                   help="pilot epochs that refine the sampled T0 by T <- T*ln(acceptance)/ln(SHARE), each from "
-                        f"the initial parameters with random numbers of its own (default {d.t0_pilots}; 0: the sample alone)")
-    b.add_argument("--ladder-rungs", type=int, default=None, metavar="R",
-                   help="replica exchange: chains form ladders of R temperatures, chain c at rung c mod R "
-                        f"(default {d.ladder_rungs}: no ladder)")
-    b.add_argument("--ladder-top", type=float, default=None, metavar="RATIO",
-                   help=f"hottest rung's temperature over the coldest's, geometric spacing (default {d.ladder_top:g})")
-    b.add_argument("--exchange-every", type=int, default=None, metavar="N",
-                   help="epochs between replica-exchange swap rounds of neighbouring rungs (default 0: no swaps)")
     return p
 
 
 def _config(ns: argparse.Namespace) -> tuple[training.RunConfig, pathlib.Path]:
-    return rundir.config_from_args(ns, training.RunConfig, training.load_config, RESUMABLE, training.flag, "anneal")
+    return rundir.config_from_args(ns, training.RunConfig, training.load_config, "anneal")
 
 
 def summary_table(result: training.Result) -> str:

@@ -1,8 +1,11 @@
-"""Argument parsing shared by the CLIs: one-line errors (exit 2) and the range and width types."""
+"""Argument parsing shared by the CLIs: one-line errors (exit 2), the range and width types, and the
+flags of a config class from its field declarations (``mjx_biped.runs.fields``)."""
 
 from __future__ import annotations
 
 import argparse
+
+from mjx_biped.runs import fields
 
 
 class Parser(argparse.ArgumentParser):
@@ -28,3 +31,25 @@ def widths(text: str) -> tuple[int, ...]:
     return widths
 
 
+
+KINDS = {"int": dict(type=int), "float": dict(type=float), "str": {}, "bool": dict(action="store_const", const=True),
+         "pair": dict(type=pair, metavar="LOW,HIGH"), "widths": dict(type=widths)}
+
+
+def add_arguments(parser: argparse.ArgumentParser, cls, titles: dict[str, str]) -> dict[str, argparse._ArgumentGroup]:
+    """One flag per field of config class ``cls``, in the ``--help`` section of its group; returns the sections.
+
+    ``titles`` maps each group of ``cls``'s declarations to its section title.
+    Every flag defaults to None, so that ``rundir.config_from_args`` sees
+    which were given; the help adds the paper symbol and the default (none
+    for a switch, or where the default is None and the help says it).
+    """
+    sections = {key: parser.add_argument_group(title) for key, title in titles.items()}
+    for name, (p, tp) in fields.declarations(cls).items():
+        kind = fields.kind(tp)
+        default = cls.__dataclass_fields__[name].default
+        shown = "" if kind == "bool" or default is None else f" (default {fields.show(default)})"
+        text = f"{p.symbol + ', ' if p.symbol else ''}{p.help}{shown}".replace("%", "%%")
+        options = {**KINDS[kind], **({"metavar": p.metavar} if p.metavar else {})}
+        sections[p.group].add_argument(fields.flag(cls, name), dest=name, default=None, help=text, **options)
+    return sections

@@ -15,9 +15,8 @@ import json
 import pathlib
 import shutil
 
-
-class ConfigError(ValueError):
-    """A run cannot start as asked; the message says what to change."""
+from mjx_biped.runs import fields
+from mjx_biped.runs.fields import ConfigError
 
 
 class JsonConfig:
@@ -69,11 +68,13 @@ def _show(value) -> str:
     return ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
 
 
-def config_from_args(ns: argparse.Namespace, cls, load, resumable: set[str], flag, prefix: str):
+def config_from_args(ns: argparse.Namespace, cls, load, prefix: str):
     """``(config, run_dir)`` of a CLI call: the flags given (not None) over ``cls``'s defaults, or on
-    ``--resume`` over the stored config, where only the ``resumable`` fields may change."""
-    fields = {f.name for f in dataclasses.fields(cls)}
-    given = {k: v for k, v in vars(ns).items() if k in fields and v is not None}
+    ``--resume`` over the stored config, where only the ``fields.resumable`` fields may change."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    resumable = fields.resumable(cls)
+    flag = lambda name: fields.flag(cls, name)
+    given = {k: v for k, v in vars(ns).items() if k in names and v is not None}
     if ns.resume:
         if ns.run_dir is None:
             raise ConfigError("--resume needs --run-dir")

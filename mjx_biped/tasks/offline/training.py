@@ -12,7 +12,6 @@ the result: a resumed run ends bit-identical to an uninterrupted one.
 from __future__ import annotations
 
 import csv
-import dataclasses
 import math
 import pathlib
 import time
@@ -28,160 +27,14 @@ from mjx_biped.viz import plots
 from mjx_biped.runs import rundir
 from mjx_biped.runs.checkpoint import Checkpoints, CheckpointError
 from mjx_biped.engine.mlp import MLP
-from mjx_biped.runs.rundir import ConfigError, JsonConfig
-from mjx_biped.engine.schedule import make_schedule
+from mjx_biped.runs.rundir import ConfigError
+from mjx_biped.tasks.offline.config import RunConfig
 
-
-@dataclasses.dataclass(frozen=True)
-class RunConfig(JsonConfig):
-    """Everything that defines an offline run.  Paper values are the defaults.
-
-    Attributes:
-      chains: independent annealing chains.
-      epochs: epochs to run in total.
-      seed: root PRNG seed.
-      t0: T, the initial temperature (paper: 1000).
-      delta_t: DeltaT, the cooling factor (paper: 0.85).
-      temp_var: TempVar, epochs between coolings (paper: 5).
-      delta_epoch: DeltaEpoch, epochs between reheats (paper: 100; 0 = never).
-      t_reheat: temperature restored by a reheat (None: T0).
-      limits_w: LimitsW, initial weight range (paper: [−2, 2]).
-      limits_v: LimitsV, proposal step range (paper: [−0.5, 0.5]).
-      k: K, proposals per epoch (paper: 100).
-      alpha, beta: α, β of Eq. 3 (paper: 0.75, 0.25).
-      greedy: accept only improvements (T = 0): the paper's "without SA".
-      block: perturb K parameters per proposal instead of one.
-      hidden: hidden-layer widths (paper: one layer of 20).
-      target_energy: a chain has converged once its best energy is at most this.
-      chunk_epochs: epochs per compiled chunk (progress and checkpoint granularity).
-      checkpoint_every: epochs between checkpoints (saved at the end of the chunk
-        that reaches each multiple, and at the end of the run).
-      t0_acceptance: if > 0, T0 is not ``t0`` but chosen so that this share of
-        worse proposals is accepted at the start (``sa.temperature_for_acceptance``
-        on ``t0_samples`` proposals per chain from the initial parameters, pooled
-        over the chains); a reheat without ``t_reheat`` restores it.
-      t0_samples: proposals sampled per chain to choose T0.
-      t0_pilots: pilot epochs that refine the sampled T0 (``auto_t0``).
-      ladder_rungs: R; > 1 puts the chains on replica-exchange ladders of R
-        rungs (``mjx_biped.engine.exchange``): chain c runs at T · ladder_top^(r/(R−1)),
-        r = c mod R.
-      ladder_top: the hottest rung's temperature over the coldest's.
-      exchange_every: N, epochs between swap rounds on the ladders (0: none).
-    """
-
-    chains: int = 64
-    epochs: int = 1000
-    seed: int = 0
-    t0: float = 1000.0
-    delta_t: float = 0.85
-    temp_var: int = 5
-    delta_epoch: int = 100
-    t_reheat: float | None = None
-    limits_w: tuple[float, float] = (-2.0, 2.0)
-    limits_v: tuple[float, float] = (-0.5, 0.5)
-    k: int = 100
-    alpha: float = 0.75
-    beta: float = 0.25
-    greedy: bool = False
-    block: bool = False
-    hidden: tuple[int, ...] = (20,)
-    target_energy: float = 0.03
-    chunk_epochs: int = 25
-    checkpoint_every: int = 100
-    t0_acceptance: float = 0.0
-    t0_samples: int = 100
-    t0_pilots: int = 4
-    ladder_rungs: int = 1
-    ladder_top: float = 10.0
-    exchange_every: int = 0
-
-    def validate(self) -> None:
-        """Raises ``ConfigError`` with a one-line message naming the bad option."""
-        for name in ("chains", "epochs", "k", "temp_var", "chunk_epochs", "checkpoint_every", "t0_samples",
-                     "ladder_rungs"):
-            if not 1 <= getattr(self, name) <= INT32_MAX:
-                raise ConfigError(f"{flag(name)} must be a positive integer (at most {INT32_MAX}), "
-                                  f"got {getattr(self, name)}")
-        if not 0 <= self.delta_epoch <= INT32_MAX:
-            raise ConfigError(f"--delta-epoch must be in [0, {INT32_MAX}] (0 = never reheat), got {self.delta_epoch}")
-        if not 0 <= self.t0_pilots <= 100:
-            raise ConfigError(f"--auto-T0-pilots must be in [0, 100], got {self.t0_pilots}")
-        if not 0 <= self.exchange_every <= INT32_MAX:
-            raise ConfigError(f"--exchange-every must be in [0, {INT32_MAX}] (0 = no swaps), got {self.exchange_every}")
-        if not 0 <= self.seed < 2 ** 32:
-            raise ConfigError(f"--seed must be in [0, 2**32), got {self.seed}")
-        floats = {"t0": self.t0, "delta_t": self.delta_t, "alpha": self.alpha, "beta": self.beta,
-                  "target_energy": self.target_energy, "limits_w": self.limits_w, "limits_v": self.limits_v,
-                  "t_reheat": 0.0 if self.t_reheat is None else self.t_reheat,
-                  "t0_acceptance": self.t0_acceptance, "ladder_top": self.ladder_top}
-        for name, value in floats.items():
-            if not all(math.isfinite(v) for v in np.atleast_1d(value)):
-                raise ConfigError(f"{flag(name)} must be finite, got {value}")
-        if not 0.0 < self.delta_t <= 1.0:
-            raise ConfigError(f"--delta-t (DeltaT) must be in (0, 1], got {self.delta_t}")
-        if self.t0 < 0 or (self.t_reheat is not None and self.t_reheat < 0):
-            raise ConfigError(f"temperatures must be >= 0, got T0={self.t0}, reheat={self.t_reheat}")
-        if self.alpha < 0 or self.beta < 0:
-            raise ConfigError(f"--alpha and --beta must be >= 0, got {self.alpha}, {self.beta}")
-        for name in ("limits_w", "limits_v"):
-            lo, hi = getattr(self, name)
-            if not lo < hi:
-                raise ConfigError(f"{flag(name)} needs low < high, got [{lo}, {hi}]")
-        if not self.hidden or any(h < 1 for h in self.hidden):
-            raise ConfigError(f"--hidden needs at least one positive width, got {list(self.hidden)}")
-        if not 0.0 <= self.t0_acceptance < 1.0:
-            raise ConfigError(f"--auto-T0 (a share of worse proposals to accept) must be in (0, 1), "
-                              f"or 0 for off; got {self.t0_acceptance}")
-        if self.t0_acceptance > 0 and self.greedy:
-            raise ConfigError("--auto-T0 and --greedy exclude each other (greedy is T = 0)")
-        if self.chains % self.ladder_rungs:
-            raise ConfigError(f"--ladder-rungs {self.ladder_rungs} must divide --chains {self.chains}")
-        if self.ladder_top < 1.0:
-            raise ConfigError(f"--ladder-top (hottest over coldest rung temperature) must be >= 1, got {self.ladder_top}")
-        if self.exchange_every and self.ladder_rungs < 2:
-            raise ConfigError("--exchange-every needs a ladder: --ladder-rungs of 2 or more")
-
-    @property
-    def task(self) -> objective.Task:
-        return objective.Task(hidden=tuple(self.hidden))
-
-    @property
-    def engine(self) -> sa.Config:
-        n = self.task.mlp.n_params
-        return sa.Config(n_params=n, k=self.k, proposal_size=min(self.k, n) if self.block else 1)
-
-    def settings(self, t0: float | None = None) -> sa.Settings:
-        """The traced hyperparameters, with a settings axis of 1.
-
-        ``t0`` replaces ``self.t0`` (and the reheat temperature where that is
-        None): ``resolve_settings`` passes the automatic T0 this way.
-        """
-        t0 = 0.0 if self.greedy else (self.t0 if t0 is None else t0)
-        t_reheat = 0.0 if self.greedy else (t0 if self.t_reheat is None else self.t_reheat)
-        s = sa.Settings(
-            schedule=make_schedule(t0, self.delta_t, self.temp_var, self.delta_epoch, t_reheat),
-            limits_v=jnp.asarray(self.limits_v, jnp.float32),
-            target_energy=jnp.float32(self.target_energy),
-            task=objective.make_weights(self.alpha, self.beta, self.limits_w),
-        )
-        return jax.tree.map(lambda x: x[None], s)
-
-
-
-INT32_MAX = int(np.iinfo(np.int32).max)
-# The CLI flag of each RunConfig field, where it is not --field-name.
-FLAGS = {"t0": "--T0", "t_reheat": "--reheat-T", "k": "-K", "t0_acceptance": "--auto-T0",
-         "t0_samples": "--auto-T0-samples", "t0_pilots": "--auto-T0-pilots"}
 # fold_in tag of the parameter-init key: uint32, and no epoch (int32) reaches it.
 INIT_TAG = 2 ** 32 - 1
 # fold_in tags of the auto-T0 pilots' keys count down from here (below sa.PROBE_TAG and exchange.EXCHANGE_TAG).
 PILOT_TAG = 2 ** 32 - 16
 MAX_PILOT_STEP = math.log(1000.0)  # the most one pilot may change log T0
-
-
-def flag(name: str) -> str:
-    """The CLI flag of a ``RunConfig`` field."""
-    return FLAGS.get(name, "--" + name.replace("_", "-"))
 
 
 METRIC_FIELDS = ("epoch", "chain", "temperature", "energy", "best_energy", "accepted", "worse",

@@ -17,8 +17,6 @@ changing nothing on disk.
 from __future__ import annotations
 
 import csv
-import dataclasses
-import math
 import pathlib
 import time
 from typing import NamedTuple
@@ -29,144 +27,11 @@ import numpy as np
 
 from mjx_biped.tasks.online import balance
 from mjx_biped.engine import sa
-from mjx_biped.robot import motion, perturbation
-from mjx_biped.tasks.offline import objective
 from mjx_biped.viz import plots
 from mjx_biped.runs import rundir
 from mjx_biped.runs.checkpoint import Checkpoints
-from mjx_biped.engine.schedule import make_schedule
-from mjx_biped.runs.rundir import ConfigError, JsonConfig
-from mjx_biped.tasks.offline.training import INT32_MAX
-
-DT = 0.004  # s per control cycle: one physics step of assets/biped.xml
-
-
-@dataclasses.dataclass(frozen=True)
-class OnlineConfig(JsonConfig):
-    """Everything that defines an online run.
-
-    Attributes:
-      motion: ``frontal``, ``sagittal`` or a ``.npy`` file of postures ``[N, 20]``.
-      chains: robots per perturbation group.
-      tilt_deg: floor tilt of the tilted group (degrees; 0: no such group).
-      added_mass: sphere on the right forearm of the loaded group (kg; 0: no such group).
-      seed: root PRNG seed.
-      delta_c: Δc, the most a set-point moves per cycle (rad; paper: 0.00007).
-      delta_e: Δe, the error under which a target is learned.
-      ankle_gain: Algorithm 5's nudge per cycle, as a share of Δc.
-      ankle_deadband: Algorithm 5 acts on imbalances above this share of the foot's load.
-      t0, delta_t, temp_var, delta_epoch: the SA schedule (T, DeltaT, TempVar, DeltaEpoch).
-      limits_w, limits_v: LimitsW (initial weights), LimitsV (proposal step).
-      k: K, proposals per SA epoch.
-      max_epochs: SA epochs allowed per control cycle (0: drive with fixed networks).
-      alpha, beta: α, β of the error.
-      hidden: hidden widths of each joint network.
-      max_cycles: control cycles to run at most (a robot still running then has timed out).
-      record_every: cycles between trajectory samples.
-      chunk_cycles: cycles per compiled chunk (progress granularity; a multiple of ``record_every``).
-      checkpoint_every: cycles between checkpoints.
-    """
-
-    motion: str = "frontal"
-    chains: int = 8
-    tilt_deg: float = 1.0
-    added_mass: float = round(perturbation.PAPER_ADDED_MASS, 3)
-    seed: int = 0
-    delta_c: float = 7e-5
-    delta_e: float = 0.01
-    ankle_gain: float = 0.1
-    ankle_deadband: float = 0.1
-    t0: float = 1e-3
-    delta_t: float = 0.85
-    temp_var: int = 5
-    delta_epoch: int = 100
-    limits_w: tuple[float, float] = (-0.1, 0.1)
-    limits_v: tuple[float, float] = (-0.05, 0.05)
-    k: int = 50
-    max_epochs: int = 4
-    alpha: float = 0.75
-    beta: float = 0.25
-    hidden: tuple[int, ...] = (20,)
-    max_cycles: int = 40000
-    record_every: int = 25
-    chunk_cycles: int = 1000
-    checkpoint_every: int = 5000
-
-    def validate(self) -> None:
-        """Raises ``ConfigError`` with a one-line message naming the bad option."""
-        for name in ("chains", "temp_var", "k", "max_cycles", "record_every", "chunk_cycles", "checkpoint_every"):
-            if not 1 <= getattr(self, name) <= INT32_MAX:
-                raise ConfigError(f"{flag(name)} must be a positive integer, got {getattr(self, name)}")
-        if not 0 <= self.max_epochs <= 1000:
-            raise ConfigError(f"--max-epochs must be in [0, 1000], got {self.max_epochs}")
-        if not 0 <= self.delta_epoch <= INT32_MAX:
-            raise ConfigError(f"--delta-epoch must be >= 0 (0 = never reheat), got {self.delta_epoch}")
-        if not 0 <= self.seed < 2 ** 32:
-            raise ConfigError(f"--seed must be in [0, 2**32), got {self.seed}")
-        for name in ("tilt_deg", "added_mass", "delta_c", "delta_e", "ankle_gain", "ankle_deadband", "t0", "delta_t",
-                     "alpha", "beta", "limits_w", "limits_v"):
-            if not all(math.isfinite(v) for v in np.atleast_1d(getattr(self, name))):
-                raise ConfigError(f"{flag(name)} must be finite, got {getattr(self, name)}")
-        if self.chunk_cycles % self.record_every:
-            raise ConfigError(f"--chunk-cycles must be a multiple of --record-every ({self.record_every}), "
-                              f"got {self.chunk_cycles}")
-        if not -45 <= self.tilt_deg <= 45:
-            raise ConfigError(f"--tilt-deg must be in [-45, 45], got {self.tilt_deg}")
-        if min(self.added_mass, self.t0, self.ankle_gain, self.ankle_deadband) < 0 or self.delta_c <= 0 \
-                or self.delta_e <= 0:
-            raise ConfigError("--added-mass, --T0, --ankle-gain and --ankle-deadband must be >= 0, "
-                              "--delta-c and --delta-e > 0")
-        if not 0.0 < self.delta_t <= 1.0:
-            raise ConfigError(f"--delta-t must be in (0, 1], got {self.delta_t}")
-        for name in ("limits_w", "limits_v"):
-            lo, hi = getattr(self, name)
-            if not lo < hi:
-                raise ConfigError(f"{flag(name)} needs low < high, got [{lo}, {hi}]")
-        if not self.hidden or any(h < 1 for h in self.hidden):
-            raise ConfigError(f"--hidden needs at least one positive width, got {list(self.hidden)}")
-        try:
-            motion.load(self.motion)
-        except ValueError as err:
-            raise ConfigError(str(err)) from None
-
-    @property
-    def controller(self) -> balance.Controller:
-        return balance.Controller(hidden=tuple(self.hidden), k=self.k, record_every=self.record_every)
-
-    def groups(self) -> list[tuple[str, float, float]]:
-        """``(name, tilt_deg, added_mass)`` of each perturbation group."""
-        out = [("clean", 0.0, 0.0)]
-        if self.tilt_deg:
-            out.append((f"tilt {self.tilt_deg:g} deg", self.tilt_deg, 0.0))
-        if self.added_mass:
-            out.append((f"mass {self.added_mass:g} kg", 0.0, self.added_mass))
-        return out
-
-    def settings(self) -> balance.Settings:
-        """Per-robot settings ``[R]``, groups one after another."""
-        groups = self.groups()
-        tilt = np.repeat([g[1] for g in groups], self.chains)
-        mass = np.repeat([g[2] for g in groups], self.chains)
-        n = len(tilt)
-        one = balance.Settings(
-            sa=sa.Settings(schedule=make_schedule(self.t0, self.delta_t, self.temp_var, self.delta_epoch, None),
-                           limits_v=jnp.asarray(self.limits_v, jnp.float32), target_energy=jnp.float32(self.delta_e),
-                           task=objective.make_weights(self.alpha, self.beta, self.limits_w)),
-            delta_c=jnp.float32(self.delta_c), max_epochs=jnp.int32(self.max_epochs),
-            ankle_gain=jnp.float32(self.ankle_gain), ankle_deadband=jnp.float32(self.ankle_deadband),
-            perturbation=perturbation.make(0.0, 0.0), motion=jnp.zeros(()))
-        batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), one)
-        motions = np.repeat([motion.load(self.motion, g[1], g[2]) for g in groups], self.chains, axis=0)
-        return batched._replace(perturbation=perturbation.make(tilt, mass), motion=jnp.asarray(motions))
-
-
-
-FLAGS = {"t0": "--T0", "k": "-K"}
-RESUMABLE = {"max_cycles", "chunk_cycles", "checkpoint_every"}
-
-
-def flag(name: str) -> str:
-    return FLAGS.get(name, "--" + name.replace("_", "-"))
+from mjx_biped.runs.rundir import ConfigError
+from mjx_biped.tasks.online.config import DT, OnlineConfig
 
 
 class Result(NamedTuple):

@@ -1,0 +1,121 @@
+"""``RunConfig``: everything that defines an offline run, each field declared once (``runs.fields``).
+
+Its SA fields (T, DeltaT, TempVar, DeltaEpoch, LimitsW, LimitsV, K, α, β,
+hidden widths, seed) are the declarations the online ``OnlineConfig`` reuses
+(``fields.like``), and ``sa_settings`` builds both tasks' ``sa.Settings``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from mjx_biped.engine import sa
+from mjx_biped.engine.schedule import make_schedule
+from mjx_biped.runs.fields import ConfigError, check, param
+from mjx_biped.runs.rundir import JsonConfig
+from mjx_biped.tasks.offline import objective
+
+NEVER_NEGATIVE = "temperatures are never negative"
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig(JsonConfig):
+    """Everything that defines an offline run.  Paper values are the defaults.
+
+    Attributes: see each field's ``help``.  ``t0_acceptance`` > 0 chooses T0
+    so that this share of worse proposals is accepted at the start
+    (``training.auto_t0``); ``ladder_rungs`` R > 1 puts the chains on
+    replica-exchange ladders (``mjx_biped.engine.exchange``): chain c runs at
+    T · ladder_top^(r/(R−1)), r = c mod R.
+    """
+
+    chains: int = param(64, help="independent annealing chains", low=1, identity=False)
+    epochs: int = param(1000, help="epochs in total; on --resume, how far to continue", low=1, resumable=True,
+                        identity=False)
+    seed: int = param(0, help="root PRNG seed", low=0, high=2 ** 32, high_open=True, traced=True, identity=False)
+    t0: float = param(1000.0, symbol="T", flag="--T0", group="sa", help="initial temperature", low=0.0,
+                      note=NEVER_NEGATIVE, traced=True)
+    delta_t: float = param(0.85, symbol="DeltaT", group="sa", help="cooling factor in (0, 1], applied every TempVar epochs",
+                           low=0.0, low_open=True, high=1.0, traced=True)
+    temp_var: int = param(5, symbol="TempVar", group="sa", help="epochs between coolings", low=1, traced=True)
+    delta_epoch: int = param(100, symbol="DeltaEpoch", group="sa", help="epochs between reheats; 0 = never reheat",
+                             low=0, note="0 = never reheat", traced=True)
+    t_reheat: float | None = param(None, flag="--reheat-T", group="sa", help="temperature a reheat restores (default: T0)",
+                                   low=0.0, note=NEVER_NEGATIVE, traced=True)
+    limits_w: tuple[float, float] = param((-2.0, 2.0), symbol="LimitsW", group="sa", help="initial weight range",
+                                          traced=True)
+    limits_v: tuple[float, float] = param((-0.5, 0.5), symbol="LimitsV", group="sa", help="range of one proposal step",
+                                          traced=True)
+    k: int = param(100, symbol="K", flag="-K", group="sa", help="proposals per epoch", low=1)
+    alpha: float = param(0.75, symbol="α", group="sa", help="weight of error_equal in Eq. 3", low=0.0, traced=True)
+    beta: float = param(0.25, symbol="β", group="sa", help="weight of error_cm in Eq. 3", low=0.0, traced=True)
+    greedy: bool = param(False, group="sa", help="accept only improvements (T = 0): the paper's 'without SA' baseline",
+                         traced=True)
+    block: bool = param(False, group="sa", help="block proposal: perturb K distinct parameters at once (default: one)")
+    hidden: tuple[int, ...] = param((20,), group="sa", help="hidden-layer widths, e.g. '20' or '32,32'", low=1)
+    target_energy: float = param(0.03, group="sa", help="convergence threshold: a chain has converged at the first "
+                                 "epoch its best energy is <= this", traced=True, identity=False)
+    chunk_epochs: int = param(25, help="epochs per compiled chunk: progress-bar granularity", low=1, resumable=True,
+                              identity=False)
+    checkpoint_every: int = param(100, help="epochs between orbax checkpoints, saved at the end of the chunk that "
+                                  "reaches each multiple and at the end", low=1, resumable=True, identity=False)
+    t0_acceptance: float = param(
+        0.0, flag="--auto-T0", group="beyond", metavar="SHARE", low=0.0, high=1.0, high_open=True, note="0 = off",
+        help="choose T0 so that this share (e.g. 0.8) of worse proposals is accepted at the start, measured on "
+             "proposals sampled from each chain's initial parameters (overrides --T0; 0 = off)", traced=True)
+    t0_samples: int = param(100, flag="--auto-T0-samples", group="beyond", metavar="N", low=1, traced=True,
+                            help="proposals sampled per chain for --auto-T0")
+    t0_pilots: int = param(4, flag="--auto-T0-pilots", group="beyond", metavar="N", low=0, high=100, traced=True,
+                           help="pilot epochs that refine the sampled T0 by T <- T*ln(acceptance)/ln(SHARE), each from "
+                                "the initial parameters with random numbers of its own (0: the sample alone)")
+    ladder_rungs: int = param(1, group="beyond", metavar="R", low=1,
+                              help="replica exchange: chains form ladders of R temperatures, chain c at rung c mod R "
+                                   "(1: no ladder)")
+    ladder_top: float = param(10.0, group="beyond", metavar="RATIO", low=1.0, traced=True,
+                              note="hottest over coldest rung temperature",
+                              help="hottest rung's temperature over the coldest's, geometric spacing")
+    exchange_every: int = param(0, group="beyond", metavar="N", low=0, note="0 = no swaps",
+                                help="epochs between replica-exchange swap rounds of neighbouring rungs (0: no swaps)")
+
+    def validate(self) -> None:
+        """Raises ``ConfigError`` with a one-line message naming the bad option (the declarations, then these rules)."""
+        check(self)
+        if self.t0_acceptance > 0 and self.greedy:
+            raise ConfigError("--auto-T0 and --greedy exclude each other (greedy is T = 0)")
+        if self.chains % self.ladder_rungs:
+            raise ConfigError(f"--ladder-rungs {self.ladder_rungs} must divide --chains {self.chains}")
+        if self.exchange_every and self.ladder_rungs < 2:
+            raise ConfigError("--exchange-every needs a ladder: --ladder-rungs of 2 or more")
+
+    @property
+    def task(self) -> objective.Task:
+        return objective.Task(hidden=tuple(self.hidden))
+
+    @property
+    def engine(self) -> sa.Config:
+        n = self.task.mlp.n_params
+        return sa.Config(n_params=n, k=self.k, proposal_size=min(self.k, n) if self.block else 1)
+
+    def settings(self, t0: float | None = None) -> sa.Settings:
+        """The traced hyperparameters, with a settings axis of 1.
+
+        ``t0`` replaces ``self.t0`` (and the reheat temperature where that is
+        None): ``training.start`` passes the automatic T0 this way.
+        """
+        t0 = 0.0 if self.greedy else (self.t0 if t0 is None else t0)
+        t_reheat = 0.0 if self.greedy else (t0 if self.t_reheat is None else self.t_reheat)
+        return jax.tree.map(lambda x: x[None], sa_settings(self, t0, t_reheat, self.target_energy))
+
+
+def sa_settings(config, t0: float, t_reheat: float | None, target_energy: float) -> sa.Settings:
+    """``sa.Settings`` (no settings axis) of T0, the reheat temperature, the target energy and ``config``'s
+    DeltaT, TempVar, DeltaEpoch, LimitsV and Eq. 3 weights (α, β, LimitsW): one assembly for both tasks."""
+    return sa.Settings(
+        schedule=make_schedule(t0, config.delta_t, config.temp_var, config.delta_epoch, t_reheat),
+        limits_v=jnp.asarray(config.limits_v, jnp.float32),
+        target_energy=jnp.float32(target_energy),
+        task=objective.make_weights(config.alpha, config.beta, config.limits_w),
+    )
