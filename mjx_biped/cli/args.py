@@ -31,7 +31,6 @@ def widths(text: str) -> tuple[int, ...]:
     return widths
 
 
-
 KINDS = {"int": dict(type=int), "float": dict(type=float), "str": {}, "bool": dict(action="store_const", const=True),
          "pair": dict(type=pair, metavar="LOW,HIGH"), "widths": dict(type=widths)}
 

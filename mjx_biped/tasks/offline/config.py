@@ -38,13 +38,15 @@ class RunConfig(JsonConfig):
     seed: int = param(0, help="root PRNG seed", low=0, high=2 ** 32, high_open=True, traced=True, identity=False)
     t0: float = param(1000.0, symbol="T", flag="--T0", group="sa", help="initial temperature", low=0.0,
                       note=NEVER_NEGATIVE, traced=True)
-    delta_t: float = param(0.85, symbol="DeltaT", group="sa", help="cooling factor in (0, 1], applied every TempVar epochs",
-                           low=0.0, low_open=True, high=1.0, traced=True)
+    delta_t: float = param(0.85, symbol="DeltaT", group="sa",
+                           help="cooling factor in (0, 1], applied every TempVar epochs", low=0.0, low_open=True,
+                           high=1.0, traced=True)
     temp_var: int = param(5, symbol="TempVar", group="sa", help="epochs between coolings", low=1, traced=True)
     delta_epoch: int = param(100, symbol="DeltaEpoch", group="sa", help="epochs between reheats; 0 = never reheat",
                              low=0, note="0 = never reheat", traced=True)
-    t_reheat: float | None = param(None, flag="--reheat-T", group="sa", help="temperature a reheat restores (default: T0)",
-                                   low=0.0, note=NEVER_NEGATIVE, traced=True)
+    t_reheat: float | None = param(None, flag="--reheat-T", group="sa",
+                                   help="temperature a reheat restores (default: T0)", low=0.0, note=NEVER_NEGATIVE,
+                                   traced=True)
     limits_w: tuple[float, float] = param((-2.0, 2.0), symbol="LimitsW", group="sa", help="initial weight range",
                                           traced=True)
     limits_v: tuple[float, float] = param((-0.5, 0.5), symbol="LimitsV", group="sa", help="range of one proposal step",

@@ -37,10 +37,12 @@ class OnlineConfig(JsonConfig):
     tilt_deg: float = param(1.0, help="floor tilt about X of the tilted group, degrees; 0 = no tilted group",
                             low=-45.0, high=45.0)
     added_mass: float = param(round(perturbation.PAPER_ADDED_MASS, 3), low=0.0,
-                              help="kg of the 0.1 m sphere on the right forearm of the loaded group; 0 = no loaded group")
+                              help="kg of the 0.1 m sphere on the right forearm of the loaded group; "
+                                   "0 = no loaded group")
     seed: int = like(RunConfig, "seed", 0)
     delta_c: float = param(DELTA_C, symbol="Δc", group="controller", low=0.0, low_open=True,
-                           help=f"most a set-point moves per cycle in rad (paper: {DELTA_C:g} = {DELTA_C / DT:g} rad/s)")
+                           help=f"most a set-point moves per cycle in rad (paper: {DELTA_C:g} = "
+                                f"{DELTA_C / DT:g} rad/s)")
     delta_e: float = param(0.01, symbol="Δe", group="controller", low=0.0, low_open=True,
                            help="error under which a target is learned")
     ankle_gain: float = param(0.1, group="controller", low=0.0, help="Algorithm 5's nudge per cycle as a share of Δc")
@@ -56,7 +58,8 @@ class OnlineConfig(JsonConfig):
     max_epochs: int = param(4, group="controller", low=0, high=1000,
                             help="SA epochs allowed per control cycle (0: drive with fixed networks)")
     alpha: float = like(RunConfig, "alpha", 0.75, group="controller", help="weight of mean |target - output|")
-    beta: float = like(RunConfig, "beta", 0.25, group="controller", help="weight of the commanded posture's COM distance")
+    beta: float = like(RunConfig, "beta", 0.25, group="controller",
+                       help="weight of the commanded posture's COM distance")
     hidden: tuple[int, ...] = like(RunConfig, "hidden", (20,), group="controller",
                                    help="hidden widths of each joint network")
     max_cycles: int = param(40000, low=1, resumable=True,
