@@ -40,20 +40,18 @@ import types
 import typing
 from typing import Any
 
+from mjx_biped.runs import fields
 from mjx_biped.tasks.offline import training
 
 DEFAULT = training.RunConfig()
 FIELDS = typing.get_type_hints(training.RunConfig)
 # Fields that only enter the traced settings (sa.Settings), the chain keys or the
 # state's values, each made per setting: settings differing in nothing else share
-# one compiled program.  Any other field, including ones added later, is treated
-# as a static shape.  (t0_acceptance … ladder_top: the automatic T0 and the
-# replica-exchange ladder of issue 4, where RunConfig has them.)
-DYNAMIC = frozenset({"seed", "t0", "delta_t", "temp_var", "delta_epoch", "t_reheat", "limits_w", "limits_v",
-                     "alpha", "beta", "greedy", "target_energy", "t0_acceptance", "t0_samples", "t0_pilots",
-                     "ladder_top"}) & set(FIELDS)
+# one compiled program (declared ``traced`` on the field, ``runs.fields``).  Every
+# other field is a static shape.
+DYNAMIC = fields.traced_fields(training.RunConfig)
 # Fields that do not change a chain's trajectory (how long, how it is cut into chunks, what counts as converged).
-NOT_IDENTITY = frozenset({"seed", "chains", "epochs", "chunk_epochs", "checkpoint_every", "target_energy"})
+NOT_IDENTITY = frozenset(FIELDS) - fields.identity_fields(training.RunConfig)
 TASKS = ("offline",)
 SWEEP_KEYS = {"description": str, "claim": str, "task": str, "out": str, "baseline": str, "heatmap": list,
               "thresholds": list, "group_chains": int, "grid": dict, "setting": list}
