@@ -16,7 +16,7 @@ from mjx_biped.robot import motion, perturbation
 from mjx_biped.runs.fields import ConfigError, check, like, param
 from mjx_biped.runs.rundir import JsonConfig
 from mjx_biped.tasks.offline.config import RunConfig, sa_settings
-from mjx_biped.tasks.online import balance
+from mjx_biped.tasks.online import task
 
 DT = 0.004  # s per control cycle: one physics step of assets/biped.xml
 DELTA_C = 7e-5  # Δc of the paper, rad per cycle
@@ -81,8 +81,8 @@ class OnlineConfig(JsonConfig):
             raise ConfigError(str(err)) from None
 
     @property
-    def controller(self) -> balance.Controller:
-        return balance.Controller(hidden=tuple(self.hidden), k=self.k, record_every=self.record_every)
+    def controller(self) -> task.Controller:
+        return task.Controller(hidden=tuple(self.hidden), k=self.k, record_every=self.record_every)
 
     def groups(self) -> list[tuple[str, float, float]]:
         """``(name, tilt_deg, added_mass)`` of each perturbation group."""
@@ -93,13 +93,13 @@ class OnlineConfig(JsonConfig):
             out.append((f"mass {self.added_mass:g} kg", 0.0, self.added_mass))
         return out
 
-    def settings(self) -> balance.Settings:
+    def settings(self) -> task.Settings:
         """Per-robot settings ``[R]``, groups one after another."""
         groups = self.groups()
         tilt = np.repeat([g[1] for g in groups], self.chains)
         mass = np.repeat([g[2] for g in groups], self.chains)
         n = len(tilt)
-        one = balance.Settings(
+        one = task.Settings(
             sa=sa_settings(self, self.t0, None, self.delta_e),
             delta_c=jnp.float32(self.delta_c), max_epochs=jnp.int32(self.max_epochs),
             ankle_gain=jnp.float32(self.ankle_gain), ankle_deadband=jnp.float32(self.ankle_deadband),
