@@ -1,6 +1,7 @@
 """Hyperparameters declared once (``mjx_biped.runs.fields``): traced fields really share one compiled
 program, and the CLI flags, help and bounds come from the declarations."""
 
+import argparse
 import dataclasses
 import math
 
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 
 from mjx_biped.cli import anneal, online as online_cli
+from mjx_biped.cli.args import add_arguments
 from mjx_biped.runs import fields
 from mjx_biped.tasks.offline import training
 from mjx_biped.tasks.online import training as online_training
@@ -172,3 +174,17 @@ def test_config_json_round_trips():
         config = cls()
         assert cls.from_json(config.to_json()) == config
     assert list(RunConfig.__dataclass_fields__)[:4] == ["chains", "epochs", "seed", "t0"]
+
+
+def test_choices_are_declared_enforced_and_listed():
+    @dataclasses.dataclass(frozen=True)
+    class Demo:
+        mode: str = fields.param("a", help="a mode", choices=("a", "b"))
+
+    fields.check(Demo(mode="b"))
+    with pytest.raises(fields.ConfigError, match=r"^--mode must be one of a, b, got 'c'$"):
+        fields.check(Demo(mode="c"))
+    p = argparse.ArgumentParser()
+    add_arguments(p, Demo, {"run": "run"})
+    assert p.parse_args(["--mode", "b"]).mode == "b"
+    assert "{a,b}" in p.format_help()

@@ -49,6 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser, cls, titles: dict[str, str]) 
         default = cls.__dataclass_fields__[name].default
         shown = "" if kind == "bool" or default is None else f" (default {fields.show(default)})"
         text = f"{p.symbol + ', ' if p.symbol else ''}{p.help}{shown}".replace("%", "%%")
-        options = {**KINDS[kind], **({"metavar": p.metavar} if p.metavar else {})}
+        options = {**KINDS[kind], **({"metavar": p.metavar} if p.metavar else {}),
+                   **({"choices": p.choices} if p.choices else {})}
         sections[p.group].add_argument(fields.flag(cls, name), dest=name, default=None, help=text, **options)
     return sections

@@ -44,6 +44,7 @@ class Param:
     high_open: bool = False
     note: str | None = None
     metavar: str | None = None
+    choices: tuple[str, ...] | None = None
 
 
 def param(default, *, help: str, **declared) -> dataclasses.Field:
@@ -63,6 +64,7 @@ def param(default, *, help: str, **declared) -> dataclasses.Field:
         pair or widths); closed unless ``*_open``.
       note: said after the bound in an error, e.g. "0 = never reheat".
       metavar: the value's name in ``--help``.
+      choices: the values a ``str`` field may take (``--help`` lists them).
     """
     return dataclasses.field(default=default, metadata={"param": Param(help=help, **declared)})
 
@@ -141,6 +143,8 @@ def _within(p: Param, integer: bool, x) -> bool:
 
 def _problem(p: Param, k: str, value) -> str | None:
     """What is wrong with one field's ``value`` (None: nothing)."""
+    if k == "str" and p.choices is not None and value not in p.choices:
+        return f"must be one of {', '.join(p.choices)}, got {value!r}"
     if value is None or k in ("bool", "str"):
         return None
     integer = k in ("int", "widths")
