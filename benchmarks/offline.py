@@ -39,10 +39,11 @@ import jax
 import mujoco
 import numpy as np
 
-from common import code_version, cpu_model, peak_rss_mib, publish, spread
 from mjx_biped.engine import devices
 from mjx_biped.robot import model
 from mjx_biped.tasks.offline import objective, training
+
+from common import code_version, cpu_model, peak_rss_mib, publish, spread
 
 CHAINS = (1, 8, 64, 256)
 # Also measured: 64 chains on JAX's default CPU set-up (one device, multi-threaded).

@@ -16,8 +16,8 @@ import pytest
 from mujoco import mjx
 
 from mjx_biped.cli import online as online_cli
-from mjx_biped.tasks.online import env, observe, retrain, task, training
 from mjx_biped.robot import model, motion, perturbation
+from mjx_biped.tasks.online import env, observe, retrain, task, training
 
 CHUNK = 50
 CONFIG = training.OnlineConfig(chains=2, tilt_deg=5.0, added_mass=perturbation.PAPER_ADDED_MASS, hidden=(8,),

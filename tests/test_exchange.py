@@ -6,12 +6,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_training import SMALL, states_equal
 
 from mjx_biped.engine import exchange, sa
-from mjx_biped.tasks.offline import training
 from mjx_biped.engine.schedule import make_schedule
-
-from test_training import SMALL, states_equal
+from mjx_biped.tasks.offline import training
 
 LEVELS = np.array([0.0, 0.3, 0.5, 1.2], np.float32)  # a four-state toy system: E(x) = LEVELS[x]
 

@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_biped.cli import anneal, online as online_cli
+from mjx_biped.cli import anneal
+from mjx_biped.cli import online as online_cli
 from mjx_biped.runs import fields
 from mjx_biped.tasks.offline import training
 from mjx_biped.tasks.online import training as online_training

@@ -5,9 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_biped.tasks.offline import objective
 from mjx_biped.engine import sa
 from mjx_biped.engine.schedule import make_schedule
+from mjx_biped.tasks.offline import objective
 
 P = 6
 

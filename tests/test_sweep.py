@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from mjx_biped.cli import sweep as sweep_cli
 from mjx_biped import sweep
+from mjx_biped.cli import sweep as sweep_cli
 from mjx_biped.sweep import cache
 from mjx_biped.sweep.cache import load_group
 from mjx_biped.sweep.report import OUTPUTS, gather, is_paper_schedule

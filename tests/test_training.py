@@ -12,8 +12,8 @@ import pytest
 
 from mjx_biped.cli import anneal
 from mjx_biped.engine import devices
-from mjx_biped.tasks.offline import objective, training
 from mjx_biped.runs.checkpoint import CheckpointError, Checkpoints
+from mjx_biped.tasks.offline import objective, training
 
 SMALL = dict(chains=4, k=10, chunk_epochs=5, checkpoint_every=5)
 

@@ -15,8 +15,8 @@ import sys
 import numpy as np
 import pytest
 
-from mjx_biped.robot import model
 from mjx_biped.cli import video as video_cli
+from mjx_biped.robot import model
 from mjx_biped.viz import video
 
 HAS_OSMESA = ctypes.util.find_library("OSMesa") is not None

@@ -16,11 +16,11 @@ import sys
 
 import numpy as np
 
-from mjx_biped.engine import devices, sa
-from mjx_biped.tasks.offline import objective, training
-from mjx_biped.runs import rundir
 from mjx_biped.cli.args import Parser, add_arguments
+from mjx_biped.engine import devices, sa
+from mjx_biped.runs import rundir
 from mjx_biped.runs.checkpoint import CheckpointError
+from mjx_biped.tasks.offline import objective, training
 
 TITLES = {"run": "run", "sa": "annealing (paper symbols; paper values are the defaults)",
           "beyond": "beyond the paper"}

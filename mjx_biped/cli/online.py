@@ -13,13 +13,12 @@ import argparse
 import pathlib
 import sys
 
+from mjx_biped.cli.args import Parser, add_arguments
 from mjx_biped.engine import devices
 from mjx_biped.runs import rundir
-from mjx_biped.cli.args import Parser, add_arguments
 from mjx_biped.runs.checkpoint import CheckpointError
 from mjx_biped.runs.rundir import ConfigError
 from mjx_biped.tasks.online.training import DT, OnlineConfig, format_table, load_config, run
-
 
 TITLES = {"run": "run", "controller": "controller (Algorithms 3-5)", "sa": "annealing"}
 

@@ -10,12 +10,12 @@ import sys
 
 import jax
 
-from mjx_biped.engine import devices
-from mjx_biped.tasks.online import training
 from mjx_biped.cli.args import Parser
+from mjx_biped.engine import devices
 from mjx_biped.runs.checkpoint import CheckpointError
-from mjx_biped.tasks.online.retrain import drive, fit, load_pairs
 from mjx_biped.runs.rundir import ConfigError
+from mjx_biped.tasks.online import training
+from mjx_biped.tasks.online.retrain import drive, fit, load_pairs
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -14,6 +14,7 @@ import sys
 
 from mjx_biped.viz.video import HOLD_SECONDS, MAX_SECONDS, VideoError, render
 
+# isort: split
 import mujoco  # noqa: E402  (after viz.video chose the GL back-end)
 
 

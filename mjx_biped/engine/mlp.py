@@ -10,7 +10,6 @@ tanh hidden layers and a linear output layer (outputs are joint angles up to
 from __future__ import annotations
 
 import dataclasses
-
 from typing import NamedTuple
 
 import jax

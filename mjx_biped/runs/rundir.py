@@ -25,9 +25,8 @@ from typing import Callable, Iterable, Protocol, Sequence
 
 import numpy as np
 
-from mjx_biped.runs.checkpoint import Checkpoints
-
 from mjx_biped.runs import fields
+from mjx_biped.runs.checkpoint import Checkpoints
 from mjx_biped.runs.fields import ConfigError
 
 

@@ -16,8 +16,15 @@ import numpy as np
 
 from mjx_biped.runs.rundir import atomic_write, write_text
 from mjx_biped.sweep.spec import DEFAULT, FIELDS, NOT_IDENTITY, Sweep, run_seed, show
-from mjx_biped.sweep.stats import (Test, censored_epochs, first_epoch_at_most, mann_whitney, median_interval,
-                                   pooled_rate, window)
+from mjx_biped.sweep.stats import (
+    Test,
+    censored_epochs,
+    first_epoch_at_most,
+    mann_whitney,
+    median_interval,
+    pooled_rate,
+    window,
+)
 from mjx_biped.tasks.offline import training
 
 OUTPUTS = ("curves.npz", "summary.csv", "energy_by_epoch.png", "epochs_to_converge.png", "REPORT.md")

@@ -9,8 +9,8 @@ from typing import Callable
 
 import numpy as np
 
-from mjx_biped.robot import kinematics, model
 from mjx_biped.engine import sa
+from mjx_biped.robot import kinematics, model
 
 
 def _pyplot():

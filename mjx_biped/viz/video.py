@@ -30,6 +30,7 @@ import sys
 import time
 from typing import NamedTuple
 
+
 def _default_gl() -> None:
     """``MUJOCO_GL=osmesa`` unless set, MuJoCo is already imported, or OSMesa is missing.
 

@@ -17,9 +17,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_biped.robot import kinematics, model
 from mjx_biped.engine import sa
 from mjx_biped.engine.mlp import MLP
+from mjx_biped.robot import kinematics, model
 
 
 @dataclasses.dataclass(frozen=True)

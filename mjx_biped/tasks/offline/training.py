@@ -21,13 +21,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_biped.engine import exchange, sa
-from mjx_biped.tasks.offline import objective
-from mjx_biped.viz import plots
-from mjx_biped.runs import loop, rundir
-from mjx_biped.runs.checkpoint import Checkpoints, CheckpointError
 from mjx_biped.engine.mlp import MLP
+from mjx_biped.runs import loop, rundir
+from mjx_biped.runs.checkpoint import CheckpointError, Checkpoints
 from mjx_biped.runs.rundir import ConfigError
+from mjx_biped.tasks.offline import objective
 from mjx_biped.tasks.offline.config import RunConfig
+from mjx_biped.viz import plots
 
 # fold_in tag of the parameter-init key: uint32, and no epoch (int32) reaches it.
 INIT_TAG = 2 ** 32 - 1

@@ -22,8 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mjx_biped.tasks.online import env, task, training
 from mjx_biped.tasks.offline.training import ConfigError
+from mjx_biped.tasks.online import env, task, training
 
 
 class Fit(NamedTuple):

@@ -53,8 +53,8 @@ from mjx_biped.engine.mlp import MLP
 from mjx_biped.robot import kinematics, model
 from mjx_biped.robot.perturbation import Perturbation
 from mjx_biped.tasks.offline import objective
-from mjx_biped.tasks.online.verdict import Verdict
 from mjx_biped.tasks.online.observe import N_INPUTS, Observation
+from mjx_biped.tasks.online.verdict import Verdict
 
 NET_JOINTS = ("right_hip_pitch", "right_hip_roll", "left_hip_pitch", "left_hip_roll",
               "left_knee", "right_knee", "left_shoulder_roll", "right_shoulder_roll")

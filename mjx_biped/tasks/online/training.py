@@ -24,11 +24,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_biped.tasks.online import env, task
 from mjx_biped.engine import sa
-from mjx_biped.viz import plots
 from mjx_biped.runs import loop, rundir
+from mjx_biped.tasks.online import env, task
 from mjx_biped.tasks.online.config import DT, OnlineConfig
+from mjx_biped.viz import plots
 
 
 class Result(NamedTuple):
