@@ -29,10 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_biped.engine import sa
+from mjx_biped.engine.keys import EXCHANGE_TAG
 from mjx_biped.engine.schedule import temperature
-
-# fold_in tag of the exchange key: uint32, above every epoch (int32), distinct from sa.PROBE_TAG and the init tag.
-EXCHANGE_TAG = 2 ** 32 - 3
 
 
 def ladder(n_chains: int, rungs: int, top: float) -> np.ndarray:

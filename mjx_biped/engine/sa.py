@@ -10,8 +10,8 @@ proposals, the worse ones, and the worse ones accepted.
 
 Batching is written once, here: state leaves are ``[S, C, ...]`` (settings ×
 chains), settings leaves ``[S, ...]``; one compiled program runs them all, in
-chunks of epochs (``lax.scan``).  Keys: chain key = fold_in(fold_in(root, s), c),
-epoch key = fold_in(chain key, epoch), so a chain's result depends neither on
+chunks of epochs (``lax.scan``).  Keys (``engine.keys``): chain key =
+fold_in(fold_in(root, s), c), epoch key = fold_in(chain key, epoch), so a chain's result depends neither on
 the number of chains nor on the chunk size.
 """
 
@@ -26,6 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_biped.engine import runner
+from mjx_biped.engine.keys import PROBE_TAG
+from mjx_biped.engine.keys import chain_keys as chain_keys  # sa.chain_keys, as before engine.keys
 from mjx_biped.engine.schedule import Schedule, temperature
 
 Energy = Callable[[jax.Array, Any], jax.Array]
@@ -282,13 +284,6 @@ def acceptance_rate(num, den) -> np.ndarray:
     return np.where(den > 0, num / np.maximum(den, 1), np.nan)
 
 
-def chain_keys(seed: int, n_settings: int, n_chains: int) -> jax.Array:
-    """Keys ``[S, C]``: fold_in(fold_in(key(seed), s), c)."""
-    root = jax.random.key(seed)
-    per_setting = jax.vmap(lambda s: jax.random.fold_in(root, s))(jnp.arange(n_settings))
-    return jax.vmap(lambda k: jax.vmap(lambda c: jax.random.fold_in(k, c))(jnp.arange(n_chains)))(per_setting)
-
-
 class Runner(NamedTuple):
     """Settings × chains batched, compiled functions.
 
@@ -303,10 +298,6 @@ class Runner(NamedTuple):
     init: Callable[..., ChainState]
     run: Callable[..., tuple[ChainState, EpochInfo]]
     probe: Callable[..., jax.Array] | None = None
-
-
-# fold_in tag of the probe key: uint32, above every epoch (int32); training's init uses 2**32 − 1.
-PROBE_TAG = 2 ** 32 - 2
 
 
 def _batched(fn):

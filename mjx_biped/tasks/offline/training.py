@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_biped.engine import exchange, sa
+from mjx_biped.engine.keys import INIT_TAG, PILOT_TAG, chain_keys
 from mjx_biped.engine.mlp import MLP
 from mjx_biped.runs import loop, rundir
 from mjx_biped.runs.checkpoint import CheckpointError, Checkpoints
@@ -29,10 +30,6 @@ from mjx_biped.tasks.offline import objective
 from mjx_biped.tasks.offline.config import RunConfig
 from mjx_biped.viz import plots
 
-# fold_in tag of the parameter-init key: uint32, and no epoch (int32) reaches it.
-INIT_TAG = 2 ** 32 - 1
-# fold_in tags of the auto-T0 pilots' keys count down from here (below sa.PROBE_TAG and exchange.EXCHANGE_TAG).
-PILOT_TAG = 2 ** 32 - 16
 MAX_PILOT_STEP = math.log(1000.0)  # the most one pilot may change log T0
 
 
@@ -69,7 +66,7 @@ def make_engine(config: RunConfig) -> tuple[sa.Runner, Callable[..., objective.R
 
 def init_state(config: RunConfig, runner: sa.Runner, settings: sa.Settings) -> sa.ChainState:
     """The state at epoch 0: parameters uniform in LimitsW, chains on their ladder rungs if any."""
-    keys = sa.chain_keys(config.seed, 1, config.chains)
+    keys = chain_keys(config.seed, 1, config.chains)
     mlp = config.task.mlp
     params0 = jax.vmap(jax.vmap(lambda k, w: mlp.init(jax.random.fold_in(k, INIT_TAG), w.limits_w),
                                 in_axes=(0, None)))(keys, settings.task)

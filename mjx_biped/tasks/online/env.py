@@ -30,6 +30,7 @@ import mujoco
 from mujoco import mjx
 
 from mjx_biped.engine import runner, sa
+from mjx_biped.engine.keys import NET_INIT_TAG
 from mjx_biped.robot import kinematics, model
 from mjx_biped.robot.perturbation import Overrides
 from mjx_biped.tasks.online import task
@@ -136,7 +137,7 @@ class Env:
                           y=jnp.zeros((c.buffer_size, len(task.NET_JOINTS)), jnp.float32), count=zero))
         obs = self.observer(mxr, d)
         t = self.task_for(robot, obs, self.observer.single_support(obs, c.min_support_load), settings)
-        keys = jax.random.split(jax.random.fold_in(key, 2 ** 32 - 1), len(task.NET_JOINTS))
+        keys = jax.random.split(jax.random.fold_in(key, NET_INIT_TAG), len(task.NET_JOINTS))
         params0 = jax.vmap(lambda k: c.mlp.init(k, settings.sa.task.limits_w))(keys).reshape(-1)
         return robot._replace(chain=self.kernel.init(key, params0, settings.sa._replace(task=t)))
 

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_biped.engine import sa
+from mjx_biped.engine.keys import chain_keys
 from mjx_biped.runs import loop, rundir
 from mjx_biped.tasks.online import env, task
 from mjx_biped.tasks.online.config import DT, OnlineConfig
@@ -41,7 +42,7 @@ class Result(NamedTuple):
 
 
 def init_robots(config: OnlineConfig, online: env.Online, settings: task.Settings) -> env.Robot:
-    keys = sa.chain_keys(config.seed, 1, settings.delta_c.shape[0])[0]
+    keys = chain_keys(config.seed, 1, settings.delta_c.shape[0])[0]
     return online.init(keys, settings)
 
 
