@@ -77,7 +77,7 @@ def annealing(kernel: sa.Kernel, config: sa.Config, name: str = "SA engine") -> 
         state, info = kernel.step(state, settings)
         return state, info.best_energy
 
-    return Optimiser(name, config.k, kernel.init, step)
+    return Optimiser(name=name, evaluations=config.k, init=kernel.init, step=step)
 
 
 class AdamHyper(NamedTuple):
@@ -104,15 +104,15 @@ def adam(energy: sa.Energy, name: str = "Adam") -> Optimiser:
 
     def init(key, params0, hyper: AdamHyper):
         del key  # deterministic given params0
-        return AdamState(params0, moments.init(params0), jnp.asarray(jnp.inf, params0.dtype))
+        return AdamState(params=params0, moments=moments.init(params0), best_energy=jnp.asarray(jnp.inf, params0.dtype))
 
     def step(state: AdamState, hyper: AdamHyper):
         e, g = jax.value_and_grad(energy)(state.params, hyper.task)
         direction, m = moments.update(g, state.moments)
         best = jnp.minimum(state.best_energy, jnp.where(jnp.isnan(e), jnp.inf, e))
-        return AdamState(state.params - hyper.learning_rate * direction, m, best), best
+        return AdamState(params=state.params - hyper.learning_rate * direction, moments=m, best_energy=best), best
 
-    return Optimiser(name, 1, init, step)
+    return Optimiser(name=name, evaluations=1, init=init, step=step)
 
 
 def gradient_is_finite(energy: sa.Energy, params: jax.Array, task: Any) -> bool:
@@ -186,7 +186,7 @@ def evosax_algorithm(name: str, energy: sa.Energy, n_params: int, population_siz
         inner = es.init(jax.random.fold_in(key, 0), params0, hyper.params)
         # Strongly typed leaves: a weakly typed init would recompile on the second call.
         inner = jax.tree.map(lambda x: jnp.asarray(x).astype(jnp.asarray(x).dtype), inner)
-        return EvosaxState(inner, key)
+        return EvosaxState(inner=inner, key=key)
 
     def step(state: EvosaxState, hyper: EvosaxHyper):
         key = jax.random.fold_in(state.key, state.inner.generation_counter + 1)
@@ -194,9 +194,9 @@ def evosax_algorithm(name: str, energy: sa.Energy, n_params: int, population_siz
         population, inner = es.ask(key_ask, state.inner, hyper.params)
         fitness = jax.vmap(energy, (0, None))(population, hyper.task)
         inner, _ = es.tell(key_tell, population, fitness, inner, hyper.params)
-        return EvosaxState(inner, state.key), inner.best_fitness
+        return EvosaxState(inner=inner, key=state.key), inner.best_fitness
 
-    return Optimiser(f"evosax {name}", population_size, init, step), es.default_params
+    return Optimiser(name=f"evosax {name}", evaluations=population_size, init=init, step=step), es.default_params
 
 
 class Runner(NamedTuple):
@@ -225,7 +225,7 @@ def make_runner(opt: Optimiser, max_devices: int | None = None) -> Runner:
     def run(state, hyper, n_steps: int):
         return batch.run(state, hyper, n_steps)
 
-    return Runner(jax.jit(jax.vmap(opt.init, in_axes=(0, 0, None))), run)
+    return Runner(init=jax.jit(jax.vmap(opt.init, in_axes=(0, 0, None))), run=run)
 
 
 def run_budget(opt: Optimiser, hyper: Any, keys: jax.Array, params0: jax.Array, budget: int,
@@ -253,7 +253,8 @@ def run_budget(opt: Optimiser, hyper: Any, keys: jax.Array, params0: jax.Array, 
         seconds.append(time.perf_counter() - t)
         best.append(np.asarray(b))
         done += n
-    return Trace(opt.evaluations * np.arange(1, n_steps + 1), np.concatenate(best), seconds)
+    return Trace(evaluations=opt.evaluations * np.arange(1, n_steps + 1), best_energy=np.concatenate(best),
+                 seconds=seconds)
 
 
 def best_at(trace: Trace, evaluations: int) -> np.ndarray:

@@ -73,7 +73,7 @@ class MLP:
         self._require_one_hidden_layer()
         (w1, b1), (w2, b2) = self.unflatten(theta)
         z = x @ w1 + b1
-        return Activations(z, jnp.tanh(z) @ w2 + b2)
+        return Activations(z=z, out=jnp.tanh(z) @ w2 + b2)
 
     def perturb(self, acts: Activations, theta: jax.Array, x: jax.Array, idx: jax.Array,
                 step: jax.Array) -> Activations:

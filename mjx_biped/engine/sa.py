@@ -234,7 +234,8 @@ def make_kernel(config: Config, energy: Energy, incremental: Incremental | None 
             accepted=state.accepted + n_acc, worse=state.worse + n_worse,
             worse_accepted=state.worse_accepted + n_worse_acc, t_scale=state.t_scale,
         )
-        return new_state, EpochInfo(t, e, best_e, n_acc, n_worse, n_worse_acc)
+        return new_state, EpochInfo(temperature=t, energy=e, best_energy=best_e, accepted=n_acc, worse=n_worse,
+                                    worse_accepted=n_worse_acc)
 
     def probe(state: ChainState, settings: Settings, key: jax.Array, n: int) -> jax.Array:
         idx, steps, _ = draws(key, settings.limits_v, n)
@@ -242,7 +243,7 @@ def make_kernel(config: Config, energy: Energy, incremental: Incremental | None 
         e_new = jax.vmap(lambda i, d: incremental.propose(cache, state.params, i, d, settings.task)[0])(idx, steps)
         return e_new - e0
 
-    return Kernel(init, step, probe)
+    return Kernel(init=init, step=step, probe=probe)
 
 
 def temperature_for_acceptance(deltas, target) -> np.ndarray:

@@ -47,7 +47,8 @@ class Perturbation(NamedTuple):
 
 
 def make(tilt_deg=0.0, added_mass=0.0) -> Perturbation:
-    return Perturbation(jnp.deg2rad(jnp.asarray(tilt_deg, jnp.float32)), jnp.asarray(added_mass, jnp.float32))
+    return Perturbation(tilt=jnp.deg2rad(jnp.asarray(tilt_deg, jnp.float32)),
+                        added_mass=jnp.asarray(added_mass, jnp.float32))
 
 
 def native(m: mujoco.MjModel, tilt_deg: float = 0.0, added_mass: float = 0.0) -> mujoco.MjModel:

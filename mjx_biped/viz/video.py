@@ -277,5 +277,5 @@ def render(run_dir: str | pathlib.Path, robot: int = 0, out: str | pathlib.Path 
     finally:
         renderer.close()
     writer.close()
-    return Video(out, len(idx), len(idx) + hold, fps, width, height, every,
-                 float(cycle[idx[-1]] * dt), spent)
+    return Video(path=out, rendered=len(idx), frames=len(idx) + hold, fps=fps, width=width, height=height, every=every,
+                 sim_seconds=float(cycle[idx[-1]] * dt), render_seconds=spent)

@@ -67,7 +67,7 @@ class Weights(NamedTuple):
 
 
 def make_weights(alpha=0.75, beta=0.25, limits_w=(-2.0, 2.0)) -> Weights:
-    return Weights(jnp.float32(alpha), jnp.float32(beta), jnp.asarray(limits_w, jnp.float32))
+    return Weights(alpha=jnp.float32(alpha), beta=jnp.float32(beta), limits_w=jnp.asarray(limits_w, jnp.float32))
 
 
 def error_equal(y: jax.Array, out: jax.Array) -> jax.Array:
@@ -140,7 +140,8 @@ def make(task: Task, m: mujoco.MjModel | None = None) -> Problem:
     def report(theta, w: Weights) -> Report:
         e, e_eq, e_cm, c = terms(mlp.apply(theta, x), w)
         exc = kinematics.excursion(c)
-        return Report(e, e_eq, e_cm, jnp.mean(exc <= 0.0), jnp.max(exc))
+        return Report(energy=e, error_equal=e_eq, error_cm=e_cm, stable_share=jnp.mean(exc <= 0.0),
+                      max_excursion=jnp.max(exc))
 
     def prepare(theta, w: Weights):
         acts = mlp.activations(theta, x)
@@ -150,5 +151,5 @@ def make(task: Task, m: mujoco.MjModel | None = None) -> Problem:
         acts = mlp.perturb(acts, theta, x, idx, step)
         return terms(acts.out, w)[0], acts
 
-    incremental = sa.Incremental(prepare, propose) if len(mlp.sizes) == 3 else None
-    return Problem(energy, report, incremental)
+    incremental = sa.Incremental(prepare=prepare, propose=propose) if len(mlp.sizes) == 3 else None
+    return Problem(energy=energy, report=report, incremental=incremental)

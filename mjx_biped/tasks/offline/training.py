@@ -263,7 +263,8 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
     t0 = float(np.asarray(settings.schedule.t0)[0])
     plots.training_curves(rd / "metrics.csv", rd / "curves.png",
                           title=f"{config.chains} chains, {'greedy (T = 0)' if config.greedy else f'T0 = {t0:.4g}'}")
-    return Result(rd.path, config, state, report, last, seconds, config.epochs - first, t0, tuple(map(int, swaps)))
+    return Result(run_dir=rd.path, config=config, state=state, report=report, last_info=last, seconds=seconds,
+                  epochs_run=config.epochs - first, t0=t0, swaps=tuple(map(int, swaps)))
 
 
 class Controllers(NamedTuple):
@@ -303,7 +304,8 @@ def load_controllers(run_dir: str | pathlib.Path, step: int | None = None) -> Co
     config = load_config(run_dir)
     with Checkpoints(run_dir / "checkpoints", create=False) as ckpt:
         state = ckpt.restore(abstract_state(config), step)
-    return Controllers(config.task.mlp, state.best_params, state.best_energy, _epoch_of(state), config)
+    return Controllers(mlp=config.task.mlp, params=state.best_params, best_energy=state.best_energy,
+                       epoch=_epoch_of(state), config=config)
 
 
 __all__ = ["RunConfig", "ConfigError", "CheckpointError", "Result", "train", "start", "load_config",

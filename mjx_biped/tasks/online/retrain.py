@@ -75,7 +75,7 @@ def fit(controller: task.Controller, x: np.ndarray, y: np.ndarray, key: jax.Arra
     start = float(mse(params, x, y))
     params = train(params, key_batches)
     err = np.abs(np.asarray(outputs(params, x)) - np.asarray(y))
-    return params, Fit(int(x.shape[0]), start, float(np.mean(err ** 2)), float(err.max()))
+    return params, Fit(pairs=int(x.shape[0]), mse_start=start, mse=float(np.mean(err ** 2)), max_abs=float(err.max()))
 
 
 def drive(run_dir: str | pathlib.Path, params: jax.Array, progress: bool = True) -> training.Result:

@@ -125,7 +125,8 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
                         stop=_decided, progress=bar)
     seconds = time.perf_counter() - t_start
     table = finish(rd.path, config, done.state, settings, done.step)
-    return Result(rd.path, config, done.state, table, seconds, done.step - cycle)
+    return Result(run_dir=rd.path, config=config, robots=done.state, table=table, seconds=seconds,
+                  cycles_run=done.step - cycle)
 
 
 SUMMARY_FIELDS = ("robot", "group", "status", "cycles", "sim_seconds", "sa_epochs", "worst_excursion",
