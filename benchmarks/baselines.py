@@ -83,31 +83,35 @@ def methods(plan: Plan, energy, cfg, kernel, w, t0_auto: float) -> tuple[list[Me
     one = lambda settings: jax.tree.map(lambda x: x[0], settings)
     sa_opt = baselines.annealing(kernel, cfg.engine)
     greedy = training.RunConfig(**{**cfg.__dict__, "greedy": True})
-    out = [Method("SA engine, paper schedule (T0 = 1000)", sa_opt, one(cfg.settings()), plan.chains),
-           Method(f"SA engine, auto T0 80% (T0 = {t0_auto:.3g})", sa_opt, one(cfg.settings(t0=t0_auto)), plan.chains),
-           Method("greedy (same engine, T = 0)", sa_opt, one(greedy.settings()), plan.chains)]
+    out = [Method(label="SA engine, paper schedule (T0 = 1000)", opt=sa_opt,
+                  hyper=one(cfg.settings()), chains=plan.chains),
+           Method(label=f"SA engine, auto T0 80% (T0 = {t0_auto:.3g})", opt=sa_opt,
+                  hyper=one(cfg.settings(t0=t0_auto)), chains=plan.chains),
+           Method(label="greedy (same engine, T = 0)", opt=sa_opt,
+                  hyper=one(greedy.settings()), chains=plan.chains)]
     adam = baselines.adam(energy)
     for lr in (1e-3, 1e-2, 1e-1):
-        out.append(Method(f"Adam, lr {lr:g}", adam, baselines.AdamHyper(jnp.float32(lr), w), plan.chains))
+        out.append(Method(label=f"Adam, lr {lr:g}", opt=adam,
+                          hyper=baselines.AdamHyper(learning_rate=jnp.float32(lr), task=w), chains=plan.chains))
     missing = baselines.evosax_missing()
     if missing:
         return out, missing
     n = cfg.task.mlp.n_params
     sa_es, defaults = baselines.evosax_algorithm("SimulatedAnnealing", energy, n, 16)
-    out.append(Method("evosax SimulatedAnnealing, defaults (pop 16, std 1)", sa_es,
-                      baselines.EvosaxHyper(defaults, w), plan.chains))
+    out.append(Method(label="evosax SimulatedAnnealing, defaults (pop 16, std 1)", opt=sa_es,
+                      hyper=baselines.EvosaxHyper(params=defaults, task=w), chains=plan.chains))
     # Matched: Gaussian steps of our step's size (per-dimension std 0.01: norm ~ 0.29, the std of U(-0.5, 0.5)),
     # k*T starting at our auto T0 and cooling as our schedule does per evaluation (x0.85 every 500).
     matched, defaults = baselines.evosax_algorithm("SimulatedAnnealing", energy, n, 16,
                                                    std_schedule=optax.constant_schedule(0.01))
     hyper = defaults.replace(temperature_init=t0_auto / defaults.boltzmann_constant, temperature_limit=0.0,
                              temperature_decay=0.85 ** (16 / (cfg.temp_var * cfg.k)))
-    out.append(Method("evosax SimulatedAnnealing, matched (pop 16, std 0.01, our T0 and cooling)", matched,
-                      baselines.EvosaxHyper(hyper, w), plan.chains))
+    out.append(Method(label="evosax SimulatedAnnealing, matched (pop 16, std 0.01, our T0 and cooling)", opt=matched,
+                      hyper=baselines.EvosaxHyper(params=hyper, task=w), chains=plan.chains))
     cma, defaults = baselines.evosax_algorithm("CMA_ES", energy, n, 24)
-    out.append(Method(f"evosax CMA_ES (pop 24, std_init 1; one device; budget {plan.cma_budget:,})", cma,
-                      baselines.EvosaxHyper(defaults, w), plan.cma_chains, max_devices=1, budget=plan.cma_budget,
-                      max_call_steps=5))
+    out.append(Method(label=f"evosax CMA_ES (pop 24, std_init 1; one device; budget {plan.cma_budget:,})", opt=cma,
+                      hyper=baselines.EvosaxHyper(params=defaults, task=w), chains=plan.cma_chains, max_devices=1,
+                      budget=plan.cma_budget, max_call_steps=5))
     return out, None
 
 
@@ -178,8 +182,8 @@ def measure(plan: Plan) -> tuple[list[Measured], dict]:
             jax.block_until_ready(ref_state)
             engine_rates.append(ref_calls * ref_steps * ref.opt.evaluations * plan.chains / (time.perf_counter() - t))
         n_dev = device_count_for(m.chains, jax.local_devices()[:m.max_devices])
-        results.append(Measured(m.label, m.chains, n_dev, m.opt.evaluations, best, trace.seconds[0], rates,
-                                engine_rates))
+        results.append(Measured(label=m.label, chains=m.chains, devices=n_dev, evaluations=m.opt.evaluations,
+                                best=best, first_call_s=trace.seconds[0], rates=rates, engine_rates=engine_rates))
         log(f"{m.label}: median best {float(np.median(trace.best_energy[-1])):.4f}, "
             f"{statistics.median(rates):,.0f} evaluations/s")
     return results, dict(missing=missing, grad_ok=grad_ok, t0_auto=t0_auto)

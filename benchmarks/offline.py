@@ -73,7 +73,8 @@ class Target(NamedTuple):
     goal: float
 
 
-TARGETS = (Target("x NumPy at 64 chains", 64, "numpy", 300.0), Target("x 1 chain at 64 chains", 64, "one", 32.0))
+TARGETS = (Target(label="x NumPy at 64 chains", chains=64, key="numpy", goal=300.0),
+           Target(label="x 1 chain at 64 chains", chains=64, key="one", goal=32.0))
 
 
 def log(msg: str) -> None:
@@ -141,17 +142,19 @@ def tree_of(m: mujoco.MjModel, support: str) -> Tree:
     slot_of_joint = {int(j): s for s, j in enumerate(b.dof_joint) if j >= 0}
     hinge = mujoco.mjtJoint.mjJNT_HINGE
     mass = m.body_mass / m.body_subtreemass[b.root_body]
-    bodies = [Body(-1, np.eye(3), np.zeros(3), (), np.zeros(3), 0.0)]
+    bodies = [Body(parent=-1, rot=np.eye(3), pos=np.zeros(3), hinges=(), ipos=np.zeros(3), mass=0.0)]
     for body in range(1, m.nbody):
         joints = range(m.body_jntadr[body], m.body_jntadr[body] + m.body_jntnum[body])
         if any(m.jnt_type[j] == hinge and np.any(m.jnt_pos[j] != 0) for j in joints):
             raise ValueError(f"body {body}: this FK needs hinge anchors at the body origin")
         hinges = tuple((slot_of_joint[j], skew(m.jnt_axis[j])) for j in joints if m.jnt_type[j] == hinge)
-        bodies.append(Body(int(m.body_parentid[body]), quat_to_mat(m.body_quat[body]), m.body_pos[body].copy(),
-                           hinges, m.body_ipos[body].copy(), float(mass[body])))
+        bodies.append(Body(parent=int(m.body_parentid[body]), rot=quat_to_mat(m.body_quat[body]),
+                           pos=m.body_pos[body].copy(), hinges=hinges, ipos=m.body_ipos[body].copy(),
+                           mass=float(mass[body])))
     i = model.FEET.index(support)
     sole = b.sole_site[i]
-    return Tree(tuple(bodies), int(b.foot_body[i]), quat_to_mat(m.site_quat[sole]), m.site_pos[sole].copy())
+    return Tree(bodies=tuple(bodies), foot=int(b.foot_body[i]), sole_rot=quat_to_mat(m.site_quat[sole]),
+                sole_pos=m.site_pos[sole].copy())
 
 
 def com_in_sole(tree: Tree, postures: np.ndarray) -> np.ndarray:
@@ -206,7 +209,7 @@ class NumpyChain(NamedTuple):
 def numpy_init(energy, cfg: training.RunConfig, n_params: int, rng: np.random.Generator) -> NumpyChain:
     theta = rng.uniform(*cfg.limits_w, n_params)
     e = energy(theta)
-    return NumpyChain(theta, e, theta.copy(), e, 0)
+    return NumpyChain(theta=theta, energy=e, best_theta=theta.copy(), best_energy=e, proposals=0)
 
 
 def numpy_anneal(energy, chain: NumpyChain, n: int, cfg: training.RunConfig,
@@ -226,7 +229,7 @@ def numpy_anneal(energy, chain: NumpyChain, n: int, cfg: training.RunConfig,
                 best_theta, best_e = theta.copy(), e
         else:
             theta[i] = old
-    return NumpyChain(theta, e, best_theta, best_e, chain.proposals + n)
+    return NumpyChain(theta=theta, energy=e, best_theta=best_theta, best_energy=best_e, proposals=chain.proposals + n)
 
 
 # --- One chain count, in its own process ---------------------------------------------------------

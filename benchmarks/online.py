@@ -74,11 +74,11 @@ class Kind(NamedTuple):
     default: bool = True  # False: only with --only
 
 
-KINDS = (Kind("mjx", "bare MJX (f32, Newton 4/8)", False),
-         Kind("loop-nosa", "loop, no SA (max_epochs = 0)", False),
-         Kind("loop", "loop, SA as configured", False),
-         Kind("mjx-fast", "bare MJX (f64, Newton 1/4)", True, min_robots=64, max_robots=64),
-         Kind("loop-nosa-buf1", "loop, no SA, Algorithm 4 buffer of 1 pair", False, default=False))
+KINDS = (Kind(name="mjx", label="bare MJX (f32, Newton 4/8)", x64=False),
+         Kind(name="loop-nosa", label="loop, no SA (max_epochs = 0)", x64=False),
+         Kind(name="loop", label="loop, SA as configured", x64=False),
+         Kind(name="mjx-fast", label="bare MJX (f64, Newton 1/4)", x64=True, min_robots=64, max_robots=64),
+         Kind(name="loop-nosa-buf1", label="loop, no SA, Algorithm 4 buffer of 1 pair", x64=False, default=False))
 KIND = {k.name: k for k in KINDS}
 
 
@@ -91,7 +91,8 @@ class Plan(NamedTuple):
     timeout_s: float  # per worker
 
 
-FULL, QUICK = Plan(cycles=25, repeats=3, repeat_s=1.0, timeout_s=600), Plan(25, 2, 0.2, 300)
+FULL = Plan(cycles=25, repeats=3, repeat_s=1.0, timeout_s=600)
+QUICK = Plan(cycles=25, repeats=2, repeat_s=0.2, timeout_s=300)
 
 
 def log(msg: str) -> None:
