@@ -41,8 +41,8 @@ def test_adam_gradients_are_finite_and_it_descends(start):
     w = jax.tree.map(lambda x: x[0], settings.task)
     assert baselines.gradient_is_finite(problem.energy, state.params[0], w)
     opt = baselines.adam(problem.energy)
-    trace = baselines.run_budget(opt, baselines.AdamHyper(jnp.float32(1e-2), w), state.key[0], state.params[0],
-                                 budget=60)
+    hyper = baselines.AdamHyper(learning_rate=jnp.float32(1e-2), task=w)
+    trace = baselines.run_budget(opt, hyper, state.key[0], state.params[0], budget=60)
     assert trace.best_energy.shape == (60, 4) and np.all(np.diff(trace.best_energy, axis=0) <= 0)
     np.testing.assert_allclose(trace.best_energy[0], np.asarray(state.energy[0]), rtol=1e-6)
     assert np.all(trace.best_energy[-1] < 0.9 * trace.best_energy[0])
@@ -70,7 +70,7 @@ def test_evosax_algorithms_run_on_the_energy(name, population):
     state = training.init_state(cfg, runner, settings)
     w = jax.tree.map(lambda x: x[0], settings.task)
     opt, defaults = baselines.evosax_algorithm(name, problem.energy, cfg.task.mlp.n_params, population)
-    hyper = baselines.EvosaxHyper(defaults, w)
+    hyper = baselines.EvosaxHyper(params=defaults, task=w)
     runner = baselines.make_runner(opt, max_devices=1 if name == "CMA_ES" else None)
     trace = baselines.run_budget(opt, hyper, state.key[0], state.params[0], budget=5 * population, steps_per_call=5,
                                  runner=runner)

@@ -44,7 +44,8 @@ def toy_state(n_ladders: int, rungs: int, scale: np.ndarray, every: int, seed: i
     n = n_ladders * rungs
     energy = lambda p, task: jnp.asarray(LEVELS)[p[0].astype(jnp.int32)]
     runner = sa.make_runner(sa.make_kernel(sa.Config(1, k=1), energy))
-    settings = sa.Settings(make_schedule(1.0, 1.0, 1, 0), jnp.asarray([0.0, 1.0]), jnp.float32(-1.0), jnp.float32(0))
+    settings = sa.Settings(schedule=make_schedule(1.0, 1.0, 1, 0), limits_v=jnp.asarray([0.0, 1.0]),
+                           target_energy=jnp.float32(-1.0), task=jnp.float32(0))
     settings = jax.tree.map(lambda x: x[None], settings)
     t = np.tile(scale, n_ladders)
     p = np.exp(-LEVELS[None] / t[:, None])

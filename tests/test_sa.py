@@ -22,8 +22,9 @@ def linear(params, task):
 
 def settings_for(n_settings=1, t0=1.0, delta_t=1.0, temp_var=1, delta_epoch=0, limits_v=(-0.5, 0.5),
                  task=0.0, energy_target=-1.0):
-    s = sa.Settings(make_schedule(t0, delta_t, temp_var, delta_epoch), jnp.asarray(limits_v, jnp.float32),
-                    jnp.float32(energy_target), jnp.float32(task))
+    s = sa.Settings(schedule=make_schedule(t0, delta_t, temp_var, delta_epoch),
+                    limits_v=jnp.asarray(limits_v, jnp.float32), target_energy=jnp.float32(energy_target),
+                    task=jnp.float32(task))
     return jax.tree.map(lambda x: jnp.broadcast_to(x, (n_settings,) + x.shape), s)
 
 
