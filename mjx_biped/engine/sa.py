@@ -169,6 +169,78 @@ def metropolis(u: jax.Array, delta: jax.Array, t: jax.Array) -> jax.Array:
     return ~jnp.isnan(delta) & ((delta <= 0) | (u < p))
 
 
+def init_chain(energy: Energy, key: jax.Array, params0: jax.Array, settings: Settings) -> ChainState:
+    """A chain at epoch 0 from ``params0`` (``Kernel.init`` with the energy bound)."""
+    e0 = energy(params0, settings.task)
+    zero = jnp.int32(0)
+    return ChainState(
+        params=params0, energy=e0, best_params=params0, best_energy=e0,
+        temperature=temperature(zero, settings.schedule), epoch=zero, key=key,
+        converged_epoch=jnp.where(e0 <= settings.target_energy, zero, jnp.int32(-1)),
+        accepted=zero, worse=zero, worse_accepted=zero, t_scale=jnp.ones((), e0.dtype),
+    )
+
+
+def draws(config: Config, key: jax.Array, limits_v: jax.Array, k: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """``k`` proposals' random numbers, drawn at once: indices, steps ``[k, n]`` from LimitsV, uniforms ``[k]``."""
+    key_pick, key_step, key_accept = jax.random.split(key, 3)
+    n = config.proposal_size
+    if n == 1:
+        idx = jax.random.randint(key_pick, (k, 1), 0, config.n_params)
+    else:
+        pick = lambda kk: jax.random.choice(kk, config.n_params, (n,), replace=False)
+        idx = jax.vmap(pick)(jax.random.split(key_pick, k))
+    step = jax.random.uniform(key_step, (k, n), minval=limits_v[0], maxval=limits_v[1])
+    return idx, step, jax.random.uniform(key_accept, (k,))
+
+
+def run_epoch(config: Config, incremental: Incremental, state: ChainState, settings: Settings
+              ) -> tuple[ChainState, EpochInfo]:
+    """One epoch of one chain: K proposals at the epoch's T, each accepted by ``metropolis`` (``Kernel.step``)."""
+    t = temperature(state.epoch, settings.schedule) * state.t_scale
+
+    def proposal(carry, draw):
+        params, e, cache, best_params, best_e = carry
+        idx, delta_params, u = draw
+        e_new, cache_new = incremental.propose(cache, params, idx, delta_params, settings.task)
+        delta = e_new - e
+        accept = metropolis(u, delta, t)
+        params = params.at[idx].add(jnp.where(accept, delta_params, 0.0))
+        e = jnp.where(accept, e_new, e)
+        cache = jax.tree.map(lambda new, old: jnp.where(accept, new, old), cache_new, cache)
+        better = e < best_e
+        best_params = jnp.where(better, params, best_params)
+        best_e = jnp.where(better, e, best_e)
+        worse = delta > 0
+        return (params, e, cache, best_params, best_e), (accept, worse, accept & worse)
+
+    epoch_draws = draws(config, jax.random.fold_in(state.key, state.epoch), settings.limits_v, config.k)
+    e0, cache0 = incremental.prepare(state.params, settings.task)
+    carry = (state.params, e0, cache0, state.best_params, state.best_energy)
+    (params, e, _, best_params, best_e), (acc, worse, worse_acc) = jax.lax.scan(proposal, carry, epoch_draws)
+    n_acc, n_worse, n_worse_acc = (jnp.sum(x, dtype=jnp.int32) for x in (acc, worse, worse_acc))
+    epoch = state.epoch + 1
+    newly = (state.converged_epoch < 0) & (best_e <= settings.target_energy)
+    new_state = ChainState(
+        params=params, energy=e, best_params=best_params, best_energy=best_e,
+        temperature=t, epoch=epoch, key=state.key,
+        converged_epoch=jnp.where(newly, epoch, state.converged_epoch),
+        accepted=state.accepted + n_acc, worse=state.worse + n_worse,
+        worse_accepted=state.worse_accepted + n_worse_acc, t_scale=state.t_scale,
+    )
+    return new_state, EpochInfo(temperature=t, energy=e, best_energy=best_e, accepted=n_acc, worse=n_worse,
+                                worse_accepted=n_worse_acc)
+
+
+def probe_deltas(config: Config, incremental: Incremental, state: ChainState, settings: Settings, key: jax.Array,
+                 n: int) -> jax.Array:
+    """E_new − E of ``n`` proposals drawn from ``key`` as an epoch draws them, none applied (``Kernel.probe``)."""
+    idx, steps, _ = draws(config, key, settings.limits_v, n)
+    e0, cache = incremental.prepare(state.params, settings.task)
+    e_new = jax.vmap(lambda i, d: incremental.propose(cache, state.params, i, d, settings.task)[0])(idx, steps)
+    return e_new - e0
+
+
 def make_kernel(config: Config, energy: Energy, incremental: Incremental | None = None) -> Kernel:
     """The SA kernel for one chain (Algorithm 2); batch it with ``make_runner``.
 
@@ -179,71 +251,8 @@ def make_kernel(config: Config, energy: Energy, incremental: Incremental | None 
         ``energy`` (to rounding).  Default: ``full_evaluation(energy)``.
     """
     incremental = full_evaluation(energy) if incremental is None else incremental
-
-    def init(key: jax.Array, params0: jax.Array, settings: Settings) -> ChainState:
-        e0 = energy(params0, settings.task)
-        zero = jnp.int32(0)
-        return ChainState(
-            params=params0, energy=e0, best_params=params0, best_energy=e0,
-            temperature=temperature(zero, settings.schedule), epoch=zero, key=key,
-            converged_epoch=jnp.where(e0 <= settings.target_energy, zero, jnp.int32(-1)),
-            accepted=zero, worse=zero, worse_accepted=zero, t_scale=jnp.ones((), e0.dtype),
-        )
-
-    def draws(key, limits_v, k=config.k):
-        """The epoch's random numbers, drawn at once: indices, steps ``[K, n]``, uniforms ``[K]``."""
-        key_pick, key_step, key_accept = jax.random.split(key, 3)
-        n = config.proposal_size
-        if n == 1:
-            idx = jax.random.randint(key_pick, (k, 1), 0, config.n_params)
-        else:
-            pick = lambda kk: jax.random.choice(kk, config.n_params, (n,), replace=False)
-            idx = jax.vmap(pick)(jax.random.split(key_pick, k))
-        step = jax.random.uniform(key_step, (k, n), minval=limits_v[0], maxval=limits_v[1])
-        return idx, step, jax.random.uniform(key_accept, (k,))
-
-    def step(state: ChainState, settings: Settings) -> tuple[ChainState, EpochInfo]:
-        t = temperature(state.epoch, settings.schedule) * state.t_scale
-
-        def proposal(carry, draw):
-            params, e, cache, best_params, best_e = carry
-            idx, delta_params, u = draw
-            e_new, cache_new = incremental.propose(cache, params, idx, delta_params, settings.task)
-            delta = e_new - e
-            accept = metropolis(u, delta, t)
-            params = params.at[idx].add(jnp.where(accept, delta_params, 0.0))
-            e = jnp.where(accept, e_new, e)
-            cache = jax.tree.map(lambda new, old: jnp.where(accept, new, old), cache_new, cache)
-            better = e < best_e
-            best_params = jnp.where(better, params, best_params)
-            best_e = jnp.where(better, e, best_e)
-            worse = delta > 0
-            return (params, e, cache, best_params, best_e), (accept, worse, accept & worse)
-
-        epoch_draws = draws(jax.random.fold_in(state.key, state.epoch), settings.limits_v)
-        e0, cache0 = incremental.prepare(state.params, settings.task)
-        carry = (state.params, e0, cache0, state.best_params, state.best_energy)
-        (params, e, _, best_params, best_e), (acc, worse, worse_acc) = jax.lax.scan(proposal, carry, epoch_draws)
-        n_acc, n_worse, n_worse_acc = (jnp.sum(x, dtype=jnp.int32) for x in (acc, worse, worse_acc))
-        epoch = state.epoch + 1
-        newly = (state.converged_epoch < 0) & (best_e <= settings.target_energy)
-        new_state = ChainState(
-            params=params, energy=e, best_params=best_params, best_energy=best_e,
-            temperature=t, epoch=epoch, key=state.key,
-            converged_epoch=jnp.where(newly, epoch, state.converged_epoch),
-            accepted=state.accepted + n_acc, worse=state.worse + n_worse,
-            worse_accepted=state.worse_accepted + n_worse_acc, t_scale=state.t_scale,
-        )
-        return new_state, EpochInfo(temperature=t, energy=e, best_energy=best_e, accepted=n_acc, worse=n_worse,
-                                    worse_accepted=n_worse_acc)
-
-    def probe(state: ChainState, settings: Settings, key: jax.Array, n: int) -> jax.Array:
-        idx, steps, _ = draws(key, settings.limits_v, n)
-        e0, cache = incremental.prepare(state.params, settings.task)
-        e_new = jax.vmap(lambda i, d: incremental.propose(cache, state.params, i, d, settings.task)[0])(idx, steps)
-        return e_new - e0
-
-    return Kernel(init=init, step=step, probe=probe)
+    return Kernel(init=functools.partial(init_chain, energy), step=functools.partial(run_epoch, config, incremental),
+                  probe=functools.partial(probe_deltas, config, incremental))
 
 
 def temperature_for_acceptance(deltas, target) -> np.ndarray:
