@@ -81,8 +81,6 @@ def log(msg: str) -> None:
     print(f"[offline-bench] {msg}", file=sys.stderr, flush=True)
 
 
-
-
 # --- The NumPy baseline: MLP, forward kinematics, energy, SA loop -------------------------------
 
 def mlp_forward(sizes: tuple[int, ...], theta: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -321,11 +319,6 @@ def run_worker(chains: int, quick: bool, one_device: bool = False) -> dict:
 # --- Report --------------------------------------------------------------------------------------
 
 
-
-
-
-
-
 def _figure(r: dict, fig: dict[int, dict[str, float]]) -> dict[str, float]:
     rate = statistics.median(r["engine_rates"])
     return dict(rate=rate, numpy=rate / statistics.median(r["numpy_rates"]),
@@ -401,8 +394,6 @@ def render(results: list[dict], command: str, plan: Plan, quick: bool) -> str:
         f"{max(r['tracked_error'] for r in results):.1e}.",
         END,
     ])
-
-
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

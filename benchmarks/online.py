@@ -30,10 +30,10 @@ no CPU for a minute is killed as deadlocked (peak RSS is that process's
 measures the loop without SA and with an Algorithm 4 buffer of one pair (what
 the 1024-pair buffer costs); it is not part of the default run.
 
-    python benchmarks/training.py                       # print the table
-    python benchmarks/training.py --write BENCHMARKS.md # also replace its section there
-    python benchmarks/training.py --quick               # smoke run (1 and 64 robots, short repeats)
-    python benchmarks/training.py --robots 64 --only loop-nosa-buf1   # one configuration
+    python benchmarks/online.py                       # print the table
+    python benchmarks/online.py --write BENCHMARKS.md # also replace its section there
+    python benchmarks/online.py --quick               # smoke run (1 and 64 robots, short repeats)
+    python benchmarks/online.py --robots 64 --only loop-nosa-buf1   # one configuration
 """
 
 from __future__ import annotations
@@ -97,8 +97,6 @@ QUICK = Plan(cycles=25, repeats=2, repeat_s=0.2, timeout_s=300)
 
 def log(msg: str) -> None:
     print(f"[online-bench] {msg}", file=sys.stderr, flush=True)
-
-
 
 
 # --- Open-loop controls and native MuJoCo -------------------------------------------------------
@@ -180,47 +178,37 @@ def bare_mjx(m, ctrl, robots: int, block: int):
     return (lambda d: bare.run(d, (), len(ctrl))[0]), batch, runner.device_count_for(robots)
 
 
-def worker(kind: Kind, robots: int, plan: Plan) -> dict:
+def compiled_call(kind: Kind, config, m, ctrl, robots: int, plan: Plan):
+    """``(call, state, devices)``: ``call(state) -> state`` runs one compiled chunk of the row's configuration."""
     import jax
-
-    if kind.x64:
-        jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
-    import numpy as np
 
     from mjx_biped.engine import runner
-    from mjx_biped.robot import model
-    from mjx_biped.tasks.online import env, task, training
+    from mjx_biped.tasks.online import env, training
 
-    rss_import = peak_rss_mib()
-    config = training.OnlineConfig(chains=robots, **CONFIG_KW)
-    m = model.load()
-    if kind.name == "mjx-fast":
-        m = copy.deepcopy(m)  # model.load() is cached: never mutate it
-        m.opt.iterations, m.opt.ls_iterations = 1, 4
-    ctrl = ramp_controls(m, config, plan.cycles)
-    native = Native(model.load(), robots, ctrl)
-    native.run()  # warm the pool
-
-    t = time.perf_counter()
-    extra = {}
     if kind.name.startswith("mjx"):
         fn, start, n_dev = bare_mjx(m, ctrl, robots, config.controller.robot_block)
         jax.block_until_ready(start)
-        call = lambda s: fn(start)  # every call steps the same robots from qpos0 with the same controls
-        state = start
-    else:
-        controller = config.controller
-        if kind.name == "loop-nosa-buf1":  # what the per-robot buffer of 1024 pairs costs the loop
-            controller = dataclasses.replace(controller, buffer_size=1)
-        on = env.make(controller)
-        settings = config.settings()
-        if kind.name.startswith("loop-nosa"):
-            settings = settings._replace(max_epochs=jnp.zeros_like(settings.max_epochs))
-        state = jax.block_until_ready(training.init_robots(config, on, settings))
-        n_dev = runner.device_count_for(robots)
-        call = lambda s: on.run(s, settings, plan.cycles)[0]
-    setup_s = time.perf_counter() - t
+        return (lambda s: fn(start)), start, n_dev  # every call steps the same robots from qpos0 with the same controls
+    controller = config.controller
+    if kind.name == "loop-nosa-buf1":  # what the per-robot buffer of 1024 pairs costs the loop
+        controller = dataclasses.replace(controller, buffer_size=1)
+    on = env.make(controller)
+    settings = config.settings()
+    if kind.name.startswith("loop-nosa"):
+        settings = settings._replace(max_epochs=jnp.zeros_like(settings.max_epochs))
+    state = jax.block_until_ready(training.init_robots(config, on, settings))
+    return (lambda s: on.run(s, settings, plan.cycles)[0]), state, runner.device_count_for(robots)
+
+
+def measure(kind: Kind, robots: int, plan: Plan, call, state, native: Native):
+    """``(state, timing, epochs0)``: the first call, a steady call, then ``plan.repeats`` timed repeats.
+
+    Each repeat is followed by a native one; ``epochs0`` is the loop's SA epochs
+    where the repeats start (None for bare MJX).
+    """
+    import jax
+    import numpy as np
 
     def timed(s):
         t = time.perf_counter()
@@ -255,24 +243,66 @@ def worker(kind: Kind, robots: int, plan: Plan) -> dict:
         native_rates.append(native.run(NATIVE_REPEAT_S)[0])
         log(f"{kind.name} x {robots}: repeat {r + 1}/{plan.repeats}: {rates[-1]:,.0f} steps/s, "
             f"native {native_rates[-1]:,.0f}")
+    timing = dict(calls_per_repeat=calls, first_call_s=first_call_s, call_s=call_s, rates=rates,
+                  native_rates=native_rates, cores_used=cpu / wall)
+    return state, timing, epochs0
 
+
+def loop_notes(state, epochs0, cycles: int) -> dict:
+    """The loop's SA epochs per robot-cycle over the ``cycles`` since ``epochs0``, and where its robots stand."""
+    import numpy as np
+
+    from mjx_biped.tasks.online import task
+
+    spent = (np.asarray(state.chain.epoch) - epochs0) / cycles
+    status = np.asarray(state.status)
+    return dict(epochs_mean=float(spent.mean()), epochs_max=float(spent.max()),
+                running=int(np.sum(status == task.Verdict.RUNNING)),
+                fell=int(np.sum(status == task.Verdict.FELL)),
+                target=float(np.median(np.asarray(state.target))))
+
+
+def bare_notes(state, native: Native, m) -> dict:
+    """How far bare MJX ends from native after the same controls."""
+    import numpy as np
+
+    _, q_native = native.run()
+    q = np.asarray(state.qpos, np.float64)
+    return dict(root_z_diff_mm=1e3 * float(np.max(np.abs(q[:, 2] - q_native[:, 2]))),
+                joint_diff_mrad=1e3 * float(np.max(np.abs(q[:, 7:] - q_native[:, 7:]))),
+                root_z_drop_mm=1e3 * float(np.max(m.qpos0[2] - q_native[:, 2])))
+
+
+def worker(kind: Kind, robots: int, plan: Plan) -> dict:
+    """One row, measured in this process: setup, compile, steady repeats against native, and the row's notes."""
+    import jax
+
+    if kind.x64:
+        jax.config.update("jax_enable_x64", True)
+
+    from mjx_biped.robot import model
+    from mjx_biped.tasks.online import training
+
+    rss_import = peak_rss_mib()
+    config = training.OnlineConfig(chains=robots, **CONFIG_KW)
+    m = model.load()
+    if kind.name == "mjx-fast":
+        m = copy.deepcopy(m)  # model.load() is cached: never mutate it
+        m.opt.iterations, m.opt.ls_iterations = 1, 4
+    ctrl = ramp_controls(m, config, plan.cycles)
+    native = Native(model.load(), robots, ctrl)
+    native.run()  # warm the pool
+
+    t = time.perf_counter()
+    call, state, n_dev = compiled_call(kind, config, m, ctrl, robots, plan)
+    setup_s = time.perf_counter() - t
+    state, timing, epochs0 = measure(kind, robots, plan, call, state, native)
     if epochs0 is not None:  # the loop: SA epochs spent, robots still running
-        cycles = plan.repeats * calls * plan.cycles  # since epochs0
-        spent = (np.asarray(state.chain.epoch) - epochs0) / cycles
-        status = np.asarray(state.status)
-        extra = dict(epochs_mean=float(spent.mean()), epochs_max=float(spent.max()),
-                     running=int(np.sum(status == task.Verdict.RUNNING)),
-                     fell=int(np.sum(status == task.Verdict.FELL)),
-                     target=float(np.median(np.asarray(state.target))))
+        extra = loop_notes(state, epochs0, cycles=plan.repeats * timing["calls_per_repeat"] * plan.cycles)
     else:  # bare MJX: how far from native after the same controls
-        _, q_native = native.run()
-        q = np.asarray(state.qpos, np.float64)
-        extra = dict(root_z_diff_mm=1e3 * float(np.max(np.abs(q[:, 2] - q_native[:, 2]))),
-                     joint_diff_mrad=1e3 * float(np.max(np.abs(q[:, 7:] - q_native[:, 7:]))),
-                     root_z_drop_mm=1e3 * float(np.max(m.qpos0[2] - q_native[:, 2])))
-    return dict(kind=kind.name, robots=robots, devices=n_dev, cycles=plan.cycles, calls_per_repeat=calls,
-                setup_s=setup_s, first_call_s=first_call_s, call_s=call_s, rates=rates, native_rates=native_rates,
-                cores_used=cpu / wall, rss_import_mib=rss_import, rss_peak_mib=peak_rss_mib(), **extra)
+        extra = bare_notes(state, native, m)
+    return dict(kind=kind.name, robots=robots, devices=n_dev, cycles=plan.cycles, setup_s=setup_s, **timing,
+                rss_import_mib=rss_import, rss_peak_mib=peak_rss_mib(), **extra)
 
 
 def cpu_seconds(pid: int) -> float:
@@ -319,11 +349,6 @@ def run_worker(kind: Kind, robots: int, quick: bool, plan: Plan) -> dict:
 # --- Report --------------------------------------------------------------------------------------
 
 
-
-
-
-
-
 def ratio(r: dict) -> float:
     return statistics.median(r["rates"]) / statistics.median(r["native_rates"])
 
@@ -360,7 +385,8 @@ def where_time_goes(results: list[dict]) -> list[str]:
     return lines
 
 
-def render(results: list[dict], command: str, plan: Plan, quick: bool, load: tuple) -> str:
+def table(results: list[dict]) -> list[str]:
+    """The markdown table, one row a worker (its error where it failed)."""
     rows = ["| robots | configuration | devices | steps/s (median) | spread | x native | native steps/s "
             "| first call s | compile s | steady call s | cores used | peak RSS MiB | notes |",
             "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
@@ -371,13 +397,22 @@ def render(results: list[dict], command: str, plan: Plan, quick: bool, load: tup
             continue
         rows.append(f"| {r['robots']} | {label} | {r['devices']} | {statistics.median(r['rates']):,.0f} | "
                     f"{spread(r['rates'])} | {ratio(r):.2f}x | {statistics.median(r['native_rates']):,.0f} | "
-                    f"{r['first_call_s']:.1f} | {r['first_call_s'] - r['call_s']:.1f} | {r['call_s']:.2f} | {r['cores_used']:.2f} | "
-                    f"{r['rss_peak_mib']:,.0f} | {note(r)} |")
+                    f"{r['first_call_s']:.1f} | {r['first_call_s'] - r['call_s']:.1f} | {r['call_s']:.2f} | "
+                    f"{r['cores_used']:.2f} | {r['rss_peak_mib']:,.0f} | {note(r)} |")
+    return rows
+
+
+def target_verdict(results: list[dict]) -> str:
+    """The full loop's ratio to native at each robot count, and whether the best meets 0.9x."""
     loops = {r["robots"]: ratio(r) for r in results if r["kind"] == "loop" and "rates" in r}
     best = max(loops.values()) if loops else math.nan
-    verdict = ("not measured" if math.isnan(best) else
-               ", ".join(f"{n}: {v:.2f}x" for n, v in sorted(loops.items()))
-               + (" — met" if best >= 0.9 else " — **NOT met**"))
+    return ("not measured" if math.isnan(best) else
+            ", ".join(f"{n}: {v:.2f}x" for n, v in sorted(loops.items()))
+            + (" — met" if best >= 0.9 else " — **NOT met**"))
+
+
+def render(results: list[dict], command: str, plan: Plan, quick: bool, load: tuple) -> str:
+    """The benchmark's section: the table, the target, where the time goes, and how it was measured."""
     ok = [r for r in results if "rates" in r]
     cores = os.cpu_count()
     usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else cores
@@ -398,9 +433,9 @@ def render(results: list[dict], command: str, plan: Plan, quick: bool, load: tup
         f"with the same number of robots on {NATIVE_THREADS} threads (`mujoco.rollout.Rollout`, open loop: "
         "the set-point ramp of the motion without networks).",
         "",
-        *rows,
+        *table(results),
         "",
-        f"- target: the full loop >= 0.9x native: {verdict}",
+        f"- target: the full loop >= 0.9x native: {target_verdict(results)}",
         "",
         "Where the time goes (µs per robot-step, from the differences between the rows; the stages "
         "run one after another inside each cycle):",
@@ -446,11 +481,9 @@ def _version(dist: str) -> str:
         return "?"
 
 
-
-
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
-        prog="python benchmarks/training.py",
+        prog="python benchmarks/online.py",
         description="Online loop throughput (physics steps/s over all robots) of mjx_biped's controller loop at "
                     f"{', '.join(map(str, ROBOTS))} robots, with bare MJX and the loop without SA for the "
                     "breakdown, side by side with native MuJoCo on 2 threads. Prints a markdown table.")
@@ -484,7 +517,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(worker(KIND[args.worker[0]], int(args.worker[1]), plan)))
         return 0
     kinds = [KIND[k] for k in args.only.split(",")] if args.only else [k for k in KINDS if k.default]
-    command = shlex.join(["python", *(sys.argv if argv is None else ["benchmarks/training.py", *argv])])
+    command = shlex.join(["python", *(sys.argv if argv is None else ["benchmarks/online.py", *argv])])
     t = time.perf_counter()
     load_before = load_average()
     results, loads = [], []

@@ -187,6 +187,72 @@ class _Writer:
                                 duration=round(1000 / self.fps), loop=0)
 
 
+class _Stage:
+    """The robot's model, camera and renderer: ``draw(root, joints) -> frame``, following the robot.
+
+    A private model copy (its offscreen buffer is resized); ``loaded`` draws the
+    added mass's sphere at its site.  A pose with a non-finite value (a diverged
+    robot) draws the last finite one.
+    """
+
+    def __init__(self, width: int, height: int, loaded: bool):
+        m = mujoco.MjModel.from_xml_path(str(model.MODEL_PATH))
+        m.vis.global_.offwidth = max(m.vis.global_.offwidth, width)
+        m.vis.global_.offheight = max(m.vis.global_.offheight, height)
+        self.m, self.d, self.b = m, mujoco.MjData(m), model.index(m)
+        self.load_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, model.LOAD_SITE) if loaded else None
+        self.cam = _camera(distance=3.2)
+        self.qpos = m.qpos0.copy()
+        self.renderer = mujoco.Renderer(m, height=height, width=width)
+
+    def draw(self, root: np.ndarray, joints: np.ndarray) -> np.ndarray:
+        q = self.qpos.copy()
+        q[:7] = root
+        q[self.b.qpos_adr] = joints
+        if np.isfinite(q).all():
+            self.qpos = q
+        self.d.qpos[:] = self.qpos
+        mujoco.mj_forward(self.m, self.d)
+        self.cam.lookat[:] = (self.qpos[0], self.qpos[1], 0.75)
+        self.renderer.update_scene(self.d, camera=self.cam)
+        if self.load_site is not None:
+            _add_sphere(self.renderer.scene, self.d.site_xpos[self.load_site], model.SPHERE_RADIUS)
+        return self.renderer.render()
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+def _check_options(fps, width, height, every) -> None:
+    for name, v in (("fps", fps), ("width", width), ("height", height)):
+        if not isinstance(v, (int, np.integer)) or v < 2:
+            raise VideoError(f"{name} must be an integer ≥ 2, got {v!r}")
+    if every is not None and (not isinstance(every, (int, np.integer)) or every < 1):
+        raise VideoError(f"every must be a positive integer, got {every!r}")
+
+
+def _output(run_dir, robot, out, width: int, height: int, n_robots: int) -> pathlib.Path:
+    """The checked output path of robot ``robot`` (default ``<run_dir>/robot<N>.mp4``)."""
+    if not isinstance(robot, (int, np.integer)) or not 0 <= robot < n_robots:
+        raise VideoError(f"robot {robot} out of range: the run has robots 0..{n_robots - 1}")
+    out = pathlib.Path(out) if out is not None else pathlib.Path(run_dir) / f"robot{robot}.mp4"
+    if out.suffix.lower() not in (".mp4", ".gif"):
+        raise VideoError(f"{out}: the output must end in .mp4 or .gif")
+    if out.suffix.lower() == ".mp4" and (width % 2 or height % 2):
+        raise VideoError(f"an .mp4 needs an even width and height, got {width}x{height}")
+    if not out.parent.is_dir():
+        raise VideoError(f"no directory {out.parent} for {out.name}")
+    return out
+
+
+def _caption_text(t: dict[str, np.ndarray], robot: int, group: str, i: int) -> str:
+    """Group, simulated time, status and (if recorded) target index of sample ``i``."""
+    status = int(t["status"][i, robot])
+    st = Verdict(status).label if status in set(Verdict) else str(t["status"][i, robot])
+    target = f"  target {int(t['target_index'][i, robot])}" if "target_index" in t else ""
+    return f"robot {robot} ({group})  t = {t['cycle'][i, robot] * float(t['dt']):6.2f} s  {st}{target}"
+
+
 def render(run_dir: str | pathlib.Path, robot: int = 0, out: str | pathlib.Path | None = None, fps: int = 25,
            width: int = 480, height: int = 360, every: int | None = None, caption: bool = True) -> Video:
     """Renders robot ``robot`` of the online run in ``run_dir`` to ``out`` (default ``<run_dir>/robot<N>.mp4``).
@@ -207,65 +273,29 @@ def render(run_dir: str | pathlib.Path, robot: int = 0, out: str | pathlib.Path 
       VideoError: bad input (nothing is written).
       RuntimeError / ImportError: no OpenGL context (e.g. OSMesa missing: ``apt-get install libosmesa6``).
     """
-    for name, v in (("fps", fps), ("width", width), ("height", height)):
-        if not isinstance(v, (int, np.integer)) or v < 2:
-            raise VideoError(f"{name} must be an integer ≥ 2, got {v!r}")
-    if every is not None and (not isinstance(every, (int, np.integer)) or every < 1):
-        raise VideoError(f"every must be a positive integer, got {every!r}")
+    _check_options(fps, width, height, every)
     t = load_trajectory(run_dir)
-    n_robots = t["cycle"].shape[1]
-    if not isinstance(robot, (int, np.integer)) or not 0 <= robot < n_robots:
-        raise VideoError(f"robot {robot} out of range: the run has robots 0..{n_robots - 1}")
-    out = pathlib.Path(out) if out is not None else pathlib.Path(run_dir) / f"robot{robot}.mp4"
-    if out.suffix.lower() not in (".mp4", ".gif"):
-        raise VideoError(f"{out}: the output must end in .mp4 or .gif")
-    if out.suffix.lower() == ".mp4" and (width % 2 or height % 2):
-        raise VideoError(f"an .mp4 needs an even width and height, got {width}x{height}")
-    if not out.parent.is_dir():
-        raise VideoError(f"no directory {out.parent} for {out.name}")
-
+    out = _output(run_dir, robot, out, width, height, n_robots=t["cycle"].shape[1])
     dt = float(t["dt"])
     cycle, status = t["cycle"][:, robot], t["status"][:, robot]
-    root, joints = t["root"][:, robot], t["joints"][:, robot]
     group = str(t["group"][robot])
     idx = frame_samples(status, fps, every)
     hold = round(HOLD_SECONDS * fps) if status[idx[-1]] != 0 else 0  # a verdict's frame is held
     every = int(idx[1] - idx[0]) if len(idx) > 1 else 1
 
-    m = mujoco.MjModel.from_xml_path(str(model.MODEL_PATH))  # a private copy: its buffer size changes
-    m.vis.global_.offwidth = max(m.vis.global_.offwidth, width)
-    m.vis.global_.offheight = max(m.vis.global_.offheight, height)
-    b = model.index(m)
-    load_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, model.LOAD_SITE)
-    loaded = group.startswith("mass")  # online.OnlineConfig.groups() names the loaded group "mass <kg> kg"
-    d = mujoco.MjData(m)
-    cam = _camera(distance=3.2)
     draw_caption = _captioner(width) if caption else None
-    qpos = m.qpos0.copy()
-    renderer = mujoco.Renderer(m, height=height, width=width)
+    # online.OnlineConfig.groups() names the loaded group "mass <kg> kg"
+    stage = _Stage(width, height, loaded=group.startswith("mass"))
     writer = None
     spent = 0.0
     try:
         writer = _Writer(out, fps)
         for i in idx:
             t0 = time.perf_counter()
-            q = qpos.copy()
-            q[:7] = root[i]
-            q[b.qpos_adr] = joints[i]
-            if np.isfinite(q).all():  # a diverged robot keeps its last finite pose
-                qpos = q
-            d.qpos[:] = qpos
-            mujoco.mj_forward(m, d)
-            cam.lookat[:] = (qpos[0], qpos[1], 0.75)
-            renderer.update_scene(d, camera=cam)
-            if loaded:
-                _add_sphere(renderer.scene, d.site_xpos[load_site], model.SPHERE_RADIUS)
-            frame = renderer.render()
+            frame = stage.draw(t["root"][i, robot], t["joints"][i, robot])
             spent += time.perf_counter() - t0
             if draw_caption is not None:
-                st = Verdict(int(status[i])).label if int(status[i]) in set(Verdict) else str(status[i])
-                target = f"  target {int(t['target_index'][i, robot])}" if "target_index" in t else ""
-                frame = draw_caption(frame, f"robot {robot} ({group})  t = {cycle[i] * dt:6.2f} s  {st}{target}")
+                frame = draw_caption(frame, _caption_text(t, robot, group, i))
             writer.append(frame)
         for _ in range(hold):
             writer.append(frame)
@@ -275,7 +305,7 @@ def render(run_dir: str | pathlib.Path, robot: int = 0, out: str | pathlib.Path 
         out.unlink(missing_ok=True)
         raise
     finally:
-        renderer.close()
+        stage.close()
     writer.close()
     return Video(path=out, rendered=len(idx), frames=len(idx) + hold, fps=fps, width=width, height=height, every=every,
                  sim_seconds=float(cycle[idx[-1]] * dt), render_seconds=spent)
