@@ -215,3 +215,16 @@ def test_motions_are_data():
     np.testing.assert_allclose(frontal[-1, model.DOF_NAMES.index("right_hip_roll")], np.pi / 2, rtol=1e-6)
     np.testing.assert_allclose(sagittal[-1, model.DOF_NAMES.index("right_hip_pitch")], np.pi / 2, rtol=1e-6)
     np.testing.assert_array_equal(frontal[0], motion.first_stable_position())
+
+
+def test_delta_c_reaches_the_first_stable_position_search():
+    """--delta-c is the lean's step too: a coarser Δc leans a little further (the COM lags the faster lean)."""
+    coarse = 2 * motion.DELTA_C
+    slot = model.DOF_NAMES.index("left_ankle_roll")
+    default, lean = motion.first_stable_position()[slot], motion.first_stable_position(step=coarse)[slot]
+    assert default < lean < 1.02 * default
+    config = training.OnlineConfig(chains=1, tilt_deg=0.0, added_mass=0.0, delta_c=coarse)
+    np.testing.assert_array_equal(np.asarray(config.settings().motion)[0, 0],
+                                  motion.first_stable_position(step=coarse))
+    np.testing.assert_array_equal(np.asarray(training.OnlineConfig(chains=1, tilt_deg=0.0, added_mass=0.0)
+                                             .settings().motion)[0, 0], motion.first_stable_position())

@@ -25,6 +25,7 @@ import numpy as np
 from mjx_biped.robot import model, perturbation
 
 N_POSITIONS = 50
+DELTA_C = 7e-5  # Δc of the paper, rad per 4 ms step: also the first stable position's lean step
 FINAL_ANGLE = float(np.pi / 2)
 # The parallel left lean: sign of φ for each DOF, from the joint axes (feet and
 # pelvis stay level: hip roll = −ankle roll on each leg, both legs lean +y).
@@ -41,7 +42,7 @@ def lean(phi: float) -> np.ndarray:
 
 
 @functools.cache
-def first_stable_position(tilt_deg: float = 0.0, added_mass: float = 0.0, step: float = 7e-5,
+def first_stable_position(tilt_deg: float = 0.0, added_mass: float = 0.0, step: float = DELTA_C,
                           max_lean: float = 0.5) -> np.ndarray:
     """The lean that brings the COM over the left sole's centre, found by small joint moves in physics.
 
@@ -72,19 +73,25 @@ def first_stable_position(tilt_deg: float = 0.0, added_mass: float = 0.0, step: 
 
 
 def leg_raise(joint: str, n: int = N_POSITIONS, final: float = FINAL_ANGLE, tilt_deg: float = 0.0,
-              added_mass: float = 0.0) -> np.ndarray:
-    """The first stable position, then ``n`` postures with ``joint`` going linearly to ``final``."""
-    start = first_stable_position(tilt_deg, added_mass)
+              added_mass: float = 0.0, step: float = DELTA_C) -> np.ndarray:
+    """The first stable position (lean steps of Δc = ``step``), then ``n`` postures with ``joint`` going to ``final``.
+
+    ``joint`` moves linearly from its value in the first stable position.
+    """
+    start = first_stable_position(tilt_deg, added_mass, step)
     slot = model.DOF_NAMES.index(joint)
     out = np.repeat(start[None], n + 1, axis=0)
     out[1:, slot] = np.linspace(start[slot], final, n + 1)[1:]
     return out
 
 
-def load(name_or_path: str, tilt_deg: float = 0.0, added_mass: float = 0.0) -> np.ndarray:
-    """A motion by name (``frontal``, ``sagittal``), for the robot's perturbation, or an ``.npy`` file ``[N, 20]``."""
+def load(name_or_path: str, tilt_deg: float = 0.0, added_mass: float = 0.0, step: float = DELTA_C) -> np.ndarray:
+    """A motion by name (``frontal``, ``sagittal``), for the robot's perturbation, or an ``.npy`` file ``[N, 20]``.
+
+    A named motion starts at the first stable position found with lean steps of Δc = ``step``.
+    """
     if name_or_path in MOTIONS:
-        return leg_raise(MOTIONS[name_or_path], tilt_deg=tilt_deg, added_mass=added_mass)
+        return leg_raise(MOTIONS[name_or_path], tilt_deg=tilt_deg, added_mass=added_mass, step=step)
     path = pathlib.Path(name_or_path)
     if path.suffix != ".npy" or not path.is_file():
         raise ValueError(f"--motion must be one of {sorted(MOTIONS)} or an existing .npy file, got {name_or_path!r}")

@@ -19,7 +19,7 @@ from mjx_biped.tasks.offline.config import RunConfig, sa_settings
 from mjx_biped.tasks.online import task
 
 DT = 0.004  # s per control cycle: one physics step of assets/biped.xml
-DELTA_C = 7e-5  # Δc of the paper, rad per cycle
+DELTA_C = motion.DELTA_C  # Δc of the paper, rad per cycle
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,7 +76,7 @@ class OnlineConfig(JsonConfig):
             raise ConfigError(f"--chunk-cycles must be a multiple of --record-every ({self.record_every}), "
                               f"got {self.chunk_cycles}")
         try:
-            motion.load(self.motion)
+            motion.load(self.motion, step=self.delta_c)
         except ValueError as err:
             raise ConfigError(str(err)) from None
 
@@ -105,5 +105,5 @@ class OnlineConfig(JsonConfig):
             ankle_gain=jnp.float32(self.ankle_gain), ankle_deadband=jnp.float32(self.ankle_deadband),
             perturbation=perturbation.make(0.0, 0.0), motion=jnp.zeros(()))
         batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), one)
-        motions = np.repeat([motion.load(self.motion, g[1], g[2]) for g in groups], self.chains, axis=0)
+        motions = np.repeat([motion.load(self.motion, g[1], g[2], step=self.delta_c) for g in groups], self.chains, axis=0)
         return batched._replace(perturbation=perturbation.make(tilt, mass), motion=jnp.asarray(motions))
