@@ -108,7 +108,7 @@ def ramp_controls(m, config, n: int):
     from mjx_biped.robot import model, motion
 
     b = model.index(m)
-    postures = motion.load(config.motion, step=config.delta_c)[:, b.moving_dof].astype(np.float64)
+    postures = motion.load(config.motion)[:, b.moving_dof].astype(np.float64)
     command, target = np.zeros(len(b.actuator_ids)), 0
     ctrl = np.zeros((n, m.nu))
     for t in range(n):

@@ -217,14 +217,14 @@ def test_motions_are_data():
     np.testing.assert_array_equal(frontal[0], motion.first_stable_position())
 
 
-def test_delta_c_reaches_the_first_stable_position_search():
-    """--delta-c is the lean's step too: a coarser Δc leans a little further (the COM lags the faster lean)."""
+def test_the_lean_step_reaches_the_first_stable_position_search():
+    """A motion's ``step`` is the search's Δc: a coarser one leans a little further (the COM lags the faster lean)."""
     coarse = 2 * motion.DELTA_C
     slot = model.DOF_NAMES.index("left_ankle_roll")
-    default, lean = motion.first_stable_position()[slot], motion.first_stable_position(step=coarse)[slot]
+    default, lean = motion.first_stable_position()[slot], motion.load("frontal", step=coarse)[0, slot]
     assert default < lean < 1.02 * default
-    config = training.OnlineConfig(chains=1, tilt_deg=0.0, added_mass=0.0, delta_c=coarse)
-    np.testing.assert_array_equal(np.asarray(config.settings().motion)[0, 0],
-                                  motion.first_stable_position(step=coarse))
-    np.testing.assert_array_equal(np.asarray(training.OnlineConfig(chains=1, tilt_deg=0.0, added_mass=0.0)
-                                             .settings().motion)[0, 0], motion.first_stable_position())
+    np.testing.assert_array_equal(motion.load("sagittal", step=coarse)[0], motion.first_stable_position(step=coarse))
+    # The online run searches with the paper's Δc whatever its own (CONFIG's is 0.01: no lean found with it).
+    np.testing.assert_array_equal(np.asarray(CONFIG.settings().motion)[:, 0],
+                                  np.repeat([motion.first_stable_position(*g[1:]) for g in CONFIG.groups()],
+                                            CONFIG.chains, axis=0))

@@ -50,7 +50,10 @@ def first_stable_position(tilt_deg: float = 0.0, added_mass: float = 0.0, step: 
     while the lean φ grows by ``step`` rad per 4 ms step (the paper's Δc), and
     stops once the COM's ground projection along gravity reaches the left
     sole's centre line (y = 0 there): φ ≈ 0.125 rad on flat ground, more on a
-    floor tilted downhill to the right or with the load on the right hand.
+    floor tilted downhill to the right or with the load on the right hand.  The
+    search is dynamic: a much larger ``step`` lets the lean outrun the COM
+    (5e-3 stops at 0.40 rad on flat ground; 1e-2 finds no lean), so online runs
+    keep the paper's Δc here whatever their ``--delta-c``.
     """
     base = model.load()
     m = perturbation.native(base, tilt_deg, added_mass) if tilt_deg or added_mass else base

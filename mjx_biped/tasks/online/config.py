@@ -76,7 +76,7 @@ class OnlineConfig(JsonConfig):
             raise ConfigError(f"--chunk-cycles must be a multiple of --record-every ({self.record_every}), "
                               f"got {self.chunk_cycles}")
         try:
-            motion.load(self.motion, step=self.delta_c)
+            motion.load(self.motion)
         except ValueError as err:
             raise ConfigError(str(err)) from None
 
@@ -105,5 +105,8 @@ class OnlineConfig(JsonConfig):
             ankle_gain=jnp.float32(self.ankle_gain), ankle_deadband=jnp.float32(self.ankle_deadband),
             perturbation=perturbation.make(0.0, 0.0), motion=jnp.zeros(()))
         batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), one)
-        motions = np.repeat([motion.load(self.motion, g[1], g[2], step=self.delta_c) for g in groups], self.chains, axis=0)
+        # The first stable position is searched with the paper's Δc whatever --delta-c is: the search is dynamic
+        # (motion.first_stable_position) and a faster lean outruns the COM (Δc = 5e-3 leans 0.40 rad instead
+        # of 0.125 on flat ground; 1e-2 finds no lean at all).
+        motions = np.repeat([motion.load(self.motion, g[1], g[2]) for g in groups], self.chains, axis=0)
         return batched._replace(perturbation=perturbation.make(tilt, mass), motion=jnp.asarray(motions))
