@@ -16,8 +16,8 @@ import pytest
 from mujoco import mjx
 
 from mjx_biped.cli import online as online_cli
-from mjx_biped.tasks.online import env, observe, retrain, task, training
 from mjx_biped.robot import model, motion, perturbation
+from mjx_biped.tasks.online import env, observe, retrain, task, training
 
 CHUNK = 50
 CONFIG = training.OnlineConfig(chains=2, tilt_deg=5.0, added_mass=perturbation.PAPER_ADDED_MASS, hidden=(8,),
@@ -215,3 +215,16 @@ def test_motions_are_data():
     np.testing.assert_allclose(frontal[-1, model.DOF_NAMES.index("right_hip_roll")], np.pi / 2, rtol=1e-6)
     np.testing.assert_allclose(sagittal[-1, model.DOF_NAMES.index("right_hip_pitch")], np.pi / 2, rtol=1e-6)
     np.testing.assert_array_equal(frontal[0], motion.first_stable_position())
+
+
+def test_the_lean_step_reaches_the_first_stable_position_search():
+    """A motion's ``step`` is the search's Δc: a coarser one leans a little further (the COM lags the faster lean)."""
+    coarse = 2 * motion.DELTA_C
+    slot = model.DOF_NAMES.index("left_ankle_roll")
+    default, lean = motion.first_stable_position()[slot], motion.load("frontal", step=coarse)[0, slot]
+    assert default < lean < 1.02 * default
+    np.testing.assert_array_equal(motion.load("sagittal", step=coarse)[0], motion.first_stable_position(step=coarse))
+    # The online run searches with the paper's Δc whatever its own (CONFIG's is 0.01: no lean found with it).
+    np.testing.assert_array_equal(np.asarray(CONFIG.settings().motion)[:, 0],
+                                  np.repeat([motion.first_stable_position(*g[1:]) for g in CONFIG.groups()],
+                                            CONFIG.chains, axis=0))

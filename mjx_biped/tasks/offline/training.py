@@ -21,18 +21,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_biped.engine import exchange, sa
-from mjx_biped.tasks.offline import objective
-from mjx_biped.viz import plots
-from mjx_biped.runs import loop, rundir
-from mjx_biped.runs.checkpoint import Checkpoints, CheckpointError
+from mjx_biped.engine.keys import INIT_TAG, PILOT_TAG, chain_keys
 from mjx_biped.engine.mlp import MLP
+from mjx_biped.runs import loop, rundir
+from mjx_biped.runs.checkpoint import CheckpointError, Checkpoints
 from mjx_biped.runs.rundir import ConfigError
+from mjx_biped.tasks.offline import objective
 from mjx_biped.tasks.offline.config import RunConfig
+from mjx_biped.viz import plots
 
-# fold_in tag of the parameter-init key: uint32, and no epoch (int32) reaches it.
-INIT_TAG = 2 ** 32 - 1
-# fold_in tags of the auto-T0 pilots' keys count down from here (below sa.PROBE_TAG and exchange.EXCHANGE_TAG).
-PILOT_TAG = 2 ** 32 - 16
 MAX_PILOT_STEP = math.log(1000.0)  # the most one pilot may change log T0
 
 
@@ -69,7 +66,7 @@ def make_engine(config: RunConfig) -> tuple[sa.Runner, Callable[..., objective.R
 
 def init_state(config: RunConfig, runner: sa.Runner, settings: sa.Settings) -> sa.ChainState:
     """The state at epoch 0: parameters uniform in LimitsW, chains on their ladder rungs if any."""
-    keys = sa.chain_keys(config.seed, 1, config.chains)
+    keys = chain_keys(config.seed, 1, config.chains)
     mlp = config.task.mlp
     params0 = jax.vmap(jax.vmap(lambda k, w: mlp.init(jax.random.fold_in(k, INIT_TAG), w.limits_w),
                                 in_axes=(0, None)))(keys, settings.task)
@@ -266,7 +263,8 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
     t0 = float(np.asarray(settings.schedule.t0)[0])
     plots.training_curves(rd / "metrics.csv", rd / "curves.png",
                           title=f"{config.chains} chains, {'greedy (T = 0)' if config.greedy else f'T0 = {t0:.4g}'}")
-    return Result(rd.path, config, state, report, last, seconds, config.epochs - first, t0, tuple(map(int, swaps)))
+    return Result(run_dir=rd.path, config=config, state=state, report=report, last_info=last, seconds=seconds,
+                  epochs_run=config.epochs - first, t0=t0, swaps=tuple(map(int, swaps)))
 
 
 class Controllers(NamedTuple):
@@ -306,7 +304,8 @@ def load_controllers(run_dir: str | pathlib.Path, step: int | None = None) -> Co
     config = load_config(run_dir)
     with Checkpoints(run_dir / "checkpoints", create=False) as ckpt:
         state = ckpt.restore(abstract_state(config), step)
-    return Controllers(config.task.mlp, state.best_params, state.best_energy, _epoch_of(state), config)
+    return Controllers(mlp=config.task.mlp, params=state.best_params, best_energy=state.best_energy,
+                       epoch=_epoch_of(state), config=config)
 
 
 __all__ = ["RunConfig", "ConfigError", "CheckpointError", "Result", "train", "start", "load_config",

@@ -24,11 +24,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_biped.tasks.online import env, task
 from mjx_biped.engine import sa
-from mjx_biped.viz import plots
+from mjx_biped.engine.keys import chain_keys
 from mjx_biped.runs import loop, rundir
+from mjx_biped.tasks.online import env, task
 from mjx_biped.tasks.online.config import DT, OnlineConfig
+from mjx_biped.viz import plots
 
 
 class Result(NamedTuple):
@@ -41,7 +42,7 @@ class Result(NamedTuple):
 
 
 def init_robots(config: OnlineConfig, online: env.Online, settings: task.Settings) -> env.Robot:
-    keys = sa.chain_keys(config.seed, 1, settings.delta_c.shape[0])[0]
+    keys = chain_keys(config.seed, 1, settings.delta_c.shape[0])[0]
     return online.init(keys, settings)
 
 
@@ -124,7 +125,8 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
                         stop=_decided, progress=bar)
     seconds = time.perf_counter() - t_start
     table = finish(rd.path, config, done.state, settings, done.step)
-    return Result(rd.path, config, done.state, table, seconds, done.step - cycle)
+    return Result(run_dir=rd.path, config=config, robots=done.state, table=table, seconds=seconds,
+                  cycles_run=done.step - cycle)
 
 
 SUMMARY_FIELDS = ("robot", "group", "status", "cycles", "sim_seconds", "sa_epochs", "worst_excursion",
