@@ -150,6 +150,39 @@ def test_a_checkpoint_of_another_shape_is_refused(tmp_path):
         Checkpoints(tmp_path / "none", create=False)
 
 
+def _damage(step_dir):
+    """Truncates every data file of a checkpoint to half its length."""
+    for f in (x for x in step_dir.rglob("*") if x.is_file() and x.stat().st_size > 8):
+        f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+
+
+def test_a_damaged_newest_checkpoint_falls_back_to_the_newest_intact_one(tmp_path):
+    with Checkpoints(tmp_path / "ck") as ckpt:
+        for step in (10, 20, 30):
+            ckpt.save(step, _tree(step))
+    _damage(tmp_path / "ck" / "30")
+    with Checkpoints(tmp_path / "ck", create=False) as ckpt:
+        with pytest.warns(UserWarning, match="checkpoint 30 .* unreadable: using checkpoint 20"):
+            back = ckpt.restore(jax.eval_shape(_tree))
+        assert ckpt.restored_step == 20
+        np.testing.assert_array_equal(back.data["qpos"], _tree(20).data["qpos"])
+        with pytest.raises(CheckpointError, match="checkpoint 30 .* is unreadable"):
+            ckpt.restore(jax.eval_shape(_tree), 30)  # asked for by step: no fallback
+        ckpt.save(30, _tree(31))  # the resumed run saves over the damaged step
+        np.testing.assert_array_equal(ckpt.restore(jax.eval_shape(_tree)).data["qpos"], _tree(31).data["qpos"])
+
+
+def test_every_checkpoint_damaged_is_one_error(tmp_path):
+    with Checkpoints(tmp_path / "ck") as ckpt:
+        for step in (1, 2):
+            ckpt.save(step, _tree(step))
+    for step in ("1", "2"):
+        _damage(tmp_path / "ck" / step)
+    with Checkpoints(tmp_path / "ck", create=False) as ckpt:
+        with pytest.raises(CheckpointError, match="checkpoint 1 .* unreadable.*no earlier checkpoint is intact"):
+            ckpt.restore(jax.eval_shape(_tree))
+
+
 # ---------------------------------------------------------------- the loop
 
 
@@ -206,3 +239,23 @@ def test_the_loop_stops_on_the_predicate_and_saves_there():
 def test_a_chunk_rule_of_zero_ends_the_run():
     done, seen = _trace(chunk=lambda step: min(4, 23 - step) // 2 * 2)  # whole pairs only
     assert done.step == 22 and seen["bar"] == [4] * 5 + [2] and seen["saved"] == [(12, 12), (20, 20)]
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[1, 2]", "holds a JSON list, not an object"),
+    ('{"chains": "many"}', 'chains = "many" is not a int'),
+    ('{"chains": true}', "chains = true is not a int"),
+    ('{"limits_v": [1]}', "limits_v = \\[1\\] is not a pair"),
+    ('{"hidden": [2.5]}', "hidden = \\[2.5\\] is not a widths"),
+    ('{"chains": null}', "chains = null is not a int"),
+    ('{"nope": 1}', "unknown keys \\['nope'\\]"),
+    ("{", "is unreadable"),
+])
+def test_a_damaged_config_json_is_one_error(tmp_path, text, message):
+    from mjx_biped.tasks.offline.config import RunConfig
+
+    (tmp_path / "config.json").write_text(text)
+    with pytest.raises(ConfigError, match=message):
+        rundir.load_config(tmp_path, RunConfig)
+    (tmp_path / "config.json").write_text('{"t_reheat": null, "t0": 5}')
+    assert rundir.load_config(tmp_path, RunConfig).t_reheat is None  # None where the field is optional

@@ -14,6 +14,7 @@ another, and a shape mismatch is an error rather than a silent reshape.
 from __future__ import annotations
 
 import pathlib
+import warnings
 from typing import Any
 
 import jax
@@ -23,6 +24,10 @@ import orbax.checkpoint as ocp
 
 class CheckpointError(ValueError):
     """A checkpoint is missing, unreadable, or does not fit the expected state."""
+
+
+class _Unreadable(CheckpointError):
+    """A checkpoint whose files are damaged (an earlier one may still be intact)."""
 
 
 def _is_key_dtype(dtype) -> bool:
@@ -65,15 +70,28 @@ class Checkpoints:
             self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=create))
 
     def save(self, step: int, state: Any) -> None:
-        """Saves ``state`` as checkpoint ``step`` and waits until it is on disk."""
+        """Saves ``state`` as checkpoint ``step`` and waits until it is on disk.
+
+        A checkpoint already at ``step`` (a damaged one that a resume fell back
+        past) is replaced.
+        """
+        if step in self._manager.all_steps():
+            self._manager.delete(step)
         self._manager.save(step, args=ocp.args.StandardSave(to_disk(state)), force=True)
         self._manager.wait_until_finished()
 
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
 
+    def all_steps(self) -> list[int]:
+        return sorted(self._manager.all_steps())
+
     def restore(self, abstract_state: Any, step: int | None = None) -> Any:
-        """Restores checkpoint ``step`` (default: the latest) into the structure of ``abstract_state``.
+        """Restores checkpoint ``step`` (default: the newest intact one) into the structure of ``abstract_state``.
+
+        Without ``step``, a damaged newest checkpoint falls back to the newest
+        intact one before it, with a warning naming both; ``restored_step``
+        says which was read.
 
         Args:
           abstract_state: the state's ``jax.eval_shape``; typed keys in it are
@@ -81,19 +99,33 @@ class Checkpoints:
           step: which checkpoint.
 
         Raises:
-          CheckpointError: no checkpoint, an unreadable one, or one whose shapes
-            differ from ``abstract_state``.
+          CheckpointError: no checkpoint, an unreadable one (every one, without
+            ``step``), or one whose shapes differ from ``abstract_state``.
         """
-        step = self.latest_step() if step is None else step
-        if step is None:
+        steps = self.all_steps()[::-1] if step is None else [step]
+        if not steps:
             raise CheckpointError(f"no checkpoint in {self.directory}")
+        for n, candidate in enumerate(steps):
+            try:
+                state = self._restore_step(abstract_state, candidate)
+            except _Unreadable as err:
+                if n + 1 == len(steps):
+                    raise CheckpointError(str(err) if n == 0 else f"{err}; no earlier checkpoint is intact") from None
+                continue
+            if n:
+                warnings.warn(f"checkpoint {steps[0]} in {self.directory} is unreadable: using checkpoint {candidate}, "
+                              "the newest intact one", stacklevel=2)
+            self.restored_step = candidate
+            return state
+
+    def _restore_step(self, abstract_state: Any, step: int) -> Any:
         disk = to_disk(abstract_state)
         target = {name: np.zeros(x.shape, x.dtype) for name, x in disk.items()}
         try:
             loaded = self._manager.restore(step, args=ocp.args.StandardRestore(target))
         except Exception as err:  # orbax raises many types for damaged files
             first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-            raise CheckpointError(f"checkpoint {step} in {self.directory} is unreadable: {first[:300]}") from None
+            raise _Unreadable(f"checkpoint {step} in {self.directory} is unreadable: {first[:300]}") from None
         for name, want in disk.items():
             if name not in loaded:
                 raise CheckpointError(f"checkpoint {step} in {self.directory} has no array {name}: "

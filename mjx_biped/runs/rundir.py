@@ -21,6 +21,7 @@ import json
 import os
 import pathlib
 import shutil
+import typing
 from typing import Callable, Iterable, Protocol, Sequence
 
 import numpy as np
@@ -31,7 +32,12 @@ from mjx_biped.runs.fields import ConfigError
 
 
 class JsonConfig:
-    """``to_json`` / ``from_json`` for a frozen dataclass whose tuple fields come back as tuples."""
+    """``to_json`` / ``from_json`` for a frozen dataclass of the field types ``runs.fields.kind`` knows.
+
+    ``from_json`` checks what it reads: an object, no unknown keys, and each
+    value of its field's kind (tuple fields come back as tuples), so a damaged
+    or hand-edited ``config.json`` is one ``ConfigError`` naming the key.
+    """
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2)
@@ -39,14 +45,31 @@ class JsonConfig:
     @classmethod
     def from_json(cls, text: str):
         d = json.loads(text)
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = set(d) - set(fields)
+        if not isinstance(d, dict):
+            raise ConfigError(f"config.json holds a JSON {type(d).__name__}, not an object of {cls.__name__} fields")
+        types = typing.get_type_hints(cls)
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
             raise ConfigError(f"config.json has unknown keys {sorted(unknown)}")
         for name, value in d.items():
-            if isinstance(value, list) and isinstance(fields[name].default, tuple):
+            tp = types[name]
+            kind = fields.kind(tp)
+            if not (_of_kind(value, kind) or value is None and type(None) in typing.get_args(tp)):
+                raise ConfigError(f"config.json: {name} = {json.dumps(value)} is not a {kind}")
+            if kind in ("pair", "widths"):
                 d[name] = tuple(value)
         return cls(**d)
+
+
+def _of_kind(value, kind: str) -> bool:
+    """Whether a JSON value fits a field of ``kind`` (``fields.kind``)."""
+    number = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool)
+    integer = lambda x: isinstance(x, int) and not isinstance(x, bool)
+    return {
+        "int": integer, "float": number, "bool": lambda x: isinstance(x, bool), "str": lambda x: isinstance(x, str),
+        "pair": lambda x: isinstance(x, list) and len(x) == 2 and all(map(number, x)),
+        "widths": lambda x: isinstance(x, list) and all(map(integer, x)),
+    }[kind](value)
 
 
 def prepare(run_dir: pathlib.Path, overwrite: bool) -> None:
