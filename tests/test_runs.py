@@ -259,3 +259,18 @@ def test_a_damaged_config_json_is_one_error(tmp_path, text, message):
         rundir.load_config(tmp_path, RunConfig)
     (tmp_path / "config.json").write_text('{"t_reheat": null, "t0": 5}')
     assert rundir.load_config(tmp_path, RunConfig).t_reheat is None  # None where the field is optional
+
+
+def test_the_watchdog_ends_a_stalled_chunk_with_one_line_and_leaves_a_fast_one_alone(tmp_path):
+    import subprocess
+    import sys
+
+    fast = loop.run(0, 0, 3, lambda s, n: (s + n, None), lambda s: 1, watchdog=loop.Watchdog(seconds=30, what="t"))
+    assert fast.step == 3
+    code = ("import time; from mjx_biped.runs import loop; "
+            "loop.run(0, 0, 5, lambda s, n: (time.sleep(60 if s else 0) or s + n, None), lambda s: 1, "
+            "watchdog=loop.Watchdog(seconds=1.0, what='demo run'))")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.returncode == loop.EXIT_CODE
+    assert p.stderr.strip() == ("demo run: no progress for 1 s in the chunk from step 1 (a hang?); stopped, "
+                                "the last checkpoint is intact")

@@ -12,6 +12,9 @@ cuts its chunks where an uninterrupted one does.
 from __future__ import annotations
 
 import contextlib
+import os
+import sys
+import threading
 from typing import Any, Callable, Iterator, NamedTuple
 
 State = Any
@@ -29,6 +32,44 @@ class Checkpointing(NamedTuple):
 
     every: int
     save: Callable[[int, State], None]
+
+
+class Watchdog(NamedTuple):
+    """Ends a stalled run: if one chunk (its compile included) takes longer than ``seconds``, one line
+    naming ``what`` and the step goes to stderr and the process exits with ``EXIT_CODE``; the last
+    checkpoint stays intact (saves happen between chunks, never while one runs).
+
+    Attributes:
+      seconds: the longest a chunk may take.
+      what: what is running, for the message (``anneal``, ``online``, ``sweep group 3``).
+    """
+
+    seconds: float
+    what: str
+
+
+EXIT_CODE = 3  # a stalled run (the watchdog), distinct from bad input (2)
+
+
+@contextlib.contextmanager
+def _watching(watchdog: Watchdog | None, step: int) -> Iterator[None]:
+    """Arms the watchdog for one chunk from ``step``."""
+    if watchdog is None:
+        yield
+        return
+
+    def stall() -> None:
+        print(f"{watchdog.what}: no progress for {watchdog.seconds:g} s in the chunk from step {step} "
+              "(a hang?); stopped, the last checkpoint is intact", file=sys.stderr, flush=True)
+        os._exit(EXIT_CODE)
+
+    timer = threading.Timer(watchdog.seconds, stall)
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
 
 
 class Finished(NamedTuple):
@@ -61,7 +102,8 @@ def run(state: State, start: int, total: int, run_chunk: Callable[[State, int], 
         chunk: Callable[[int], int], *, sink: Callable[[int, Outputs], None] | None = None,
         after_chunk: Callable[[State, int], State] | None = None, checkpoint: Checkpointing | None = None,
         stop: Callable[[State], bool] | None = None,
-        progress: Callable[[int, State, Outputs], None] | None = None) -> Finished:
+        progress: Callable[[int, State, Outputs], None] | None = None,
+        watchdog: Watchdog | None = None) -> Finished:
     """Runs chunks from step ``start`` until ``total``, until ``stop(state)``, or until the chunk rule gives 0.
 
     Args:
@@ -75,6 +117,7 @@ def run(state: State, start: int, total: int, run_chunk: Callable[[State, int], 
       checkpoint: the checkpoint rule (``Checkpointing``); None: no checkpoints.
       stop: a predicate on the state checked before each chunk (online: every robot has a verdict).
       progress: ``progress(n, state, outputs)`` after each chunk (``progress_bar``).
+      watchdog: ends the process if one chunk stalls (``Watchdog``); None: wait forever.
     """
     stopped = (lambda s: False) if stop is None else stop
     outputs = None
@@ -83,7 +126,8 @@ def run(state: State, start: int, total: int, run_chunk: Callable[[State, int], 
         n = chunk(step)
         if n == 0:
             break
-        state, outputs = run_chunk(state, n)
+        with _watching(watchdog, step):
+            state, outputs = run_chunk(state, n)
         if sink is not None:
             sink(step, outputs)
         step += n
