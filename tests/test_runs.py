@@ -274,3 +274,21 @@ def test_the_watchdog_ends_a_stalled_chunk_with_one_line_and_leaves_a_fast_one_a
     assert p.returncode == loop.EXIT_CODE
     assert p.stderr.strip() == ("demo run: no progress for 1 s in the chunk from step 1 (a hang?); stopped, "
                                 "the last checkpoint is intact")
+
+
+def test_an_unwritable_destination_is_one_error_before_anything_is_made(tmp_path):
+    import os
+
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ConfigError, match="cannot write .*file/run: .*file is not a writable directory"):
+        rundir.check_destination(tmp_path / "file" / "run", overwrite=False)
+    assert not (tmp_path / "file" / "run").exists()
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    os.chmod(locked, 0o500)
+    try:
+        if not os.access(locked, os.W_OK):  # root ignores permission bits: then only the case above applies
+            with pytest.raises(ConfigError, match="cannot write .*locked/run: .*locked is not a writable directory"):
+                rundir.check_destination(locked / "run", overwrite=False)
+    finally:
+        os.chmod(locked, 0o700)

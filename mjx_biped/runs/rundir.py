@@ -72,8 +72,8 @@ def _of_kind(value, kind: str) -> bool:
     }[kind](value)
 
 
-def prepare(run_dir: pathlib.Path, overwrite: bool) -> None:
-    """Creates an empty ``run_dir``; a non-empty one only with ``overwrite``, and only if it is a run directory."""
+def check_destination(run_dir: pathlib.Path, overwrite: bool) -> None:
+    """``prepare``'s checks alone, changing nothing: run them before any compile."""
     if run_dir.exists() and not run_dir.is_dir():
         raise ConfigError(f"run directory {run_dir} exists and is not a directory")
     if run_dir.exists() and any(run_dir.iterdir()):
@@ -83,8 +83,25 @@ def prepare(run_dir: pathlib.Path, overwrite: bool) -> None:
         if not (run_dir / "config.json").is_file():
             raise ConfigError(f"{run_dir} is not empty and is not a run directory (no config.json): "
                               "--overwrite replaces run directories only")
-        shutil.rmtree(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    check_writable(run_dir)
+
+
+def check_writable(path: pathlib.Path) -> None:
+    """Refuses a ``path`` this process could not create or write in (its nearest existing ancestor decides)."""
+    existing = next(p for p in (path, *path.absolute().parents) if p.exists())
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise ConfigError(f"cannot write {path}: {existing} is not a writable directory")
+
+
+def prepare(run_dir: pathlib.Path, overwrite: bool) -> None:
+    """Creates an empty ``run_dir``; a non-empty one only with ``overwrite``, and only if it is a run directory."""
+    check_destination(run_dir, overwrite)
+    try:
+        if run_dir.exists() and any(run_dir.iterdir()):
+            shutil.rmtree(run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConfigError(f"cannot write run directory {run_dir}: {err.strerror or err}") from None
 
 
 def load_config(run_dir: pathlib.Path, cls):
