@@ -1,6 +1,7 @@
 """Offline SA training of the paper's Section 4.1 task (Algorithms 1-2) from the shell.
 
-    python -m mjx_biped.anneal --chains 64
+    python -m mjx_biped.anneal --chains 64            # the converging default (config.CONVERGING)
+    python -m mjx_biped.anneal --chains 64 --paper    # the paper's settings exactly
     python -m mjx_biped.anneal --run-dir runs/a --epochs 600 --resume
 
 A thin CLI over ``mjx_biped.tasks.offline.training``: it parses, checks, runs, and prints a
@@ -18,9 +19,10 @@ import numpy as np
 
 from mjx_biped.cli.args import Parser, add_arguments
 from mjx_biped.engine import devices, sa
-from mjx_biped.runs import rundir
+from mjx_biped.runs import fields, rundir
 from mjx_biped.runs.checkpoint import CheckpointError
 from mjx_biped.tasks.offline import objective, training
+from mjx_biped.tasks.offline.config import CONVERGING, paper_differences
 
 TITLES = {"run": "run", "sa": "annealing (paper symbols; paper values are the defaults)",
           "beyond": "beyond the paper"}
@@ -40,10 +42,22 @@ def parser() -> argparse.ArgumentParser:
     g.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its latest checkpoint")
     g.add_argument("--overwrite", action="store_true", help="replace a non-empty --run-dir")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g.add_argument("--paper", action="store_true",
+                   help="the paper's settings exactly (the defaults shown here); without it a fresh run starts from "
+                        f"the project's converging default, {_preset_text()}; flags given override either")
     return p
 
 
+def _preset_text() -> str:
+    return ", ".join(f"{fields.flag(training.RunConfig, k)} {fields.show(v)}" for k, v in CONVERGING.items())
+
+
 def _config(ns: argparse.Namespace) -> tuple[training.RunConfig, pathlib.Path]:
+    """The run's config: the flags given over ``CONVERGING`` (fresh runs without ``--paper``) over the paper's."""
+    if not ns.paper and not ns.resume:
+        for name, value in CONVERGING.items():
+            if getattr(ns, name) is None:
+                setattr(ns, name, value)
     return rundir.config_from_args(ns, training.RunConfig, training.load_config, "anneal")
 
 
@@ -58,11 +72,13 @@ def summary_table(result: training.Result) -> str:
     last_rate = sa.acceptance_rate(result.last_info.worse_accepted, result.last_info.worse)
     mean = lambda x: f"{np.mean(x[np.isfinite(x)]):.1%}" if np.isfinite(x).any() else "n/a"
     lines = [f"{'chain':>12} {'energy':>9} {'err_equal':>9} {'err_cm':>8} {'stable':>7} "
-             f"{'max exc(m)':>10} {'conv@':>6} {'acc_worse':>9}"]
+             f"{'max exc(m)':>10} {'feasible':>8} {'floor(m)':>8} {'range(rad)':>10} {'rms(rad)':>8} {'conv@':>6} "
+             f"{'acc_worse':>9}"]
     for name, c in picks.items():
         lines.append(f"{name + ' #' + str(c):>12} {r.energy[c]:9.5f} {r.error_equal[c]:9.5f} "
                      f"{r.error_cm[c]:8.5f} {r.stable_share[c]:7.0%} {r.max_excursion[c]:+10.4f} "
-                     f"{(str(conv[c]) if conv[c] >= 0 else '-'):>6} {rate[c]:9.2f}")
+                     f"{r.feasible_share[c]:8.0%} {r.min_clearance[c]:+8.3f} {r.max_range_excess[c]:10.3f} "
+                     f"{r.posture_rms[c]:8.3f} {(str(conv[c]) if conv[c] >= 0 else '-'):>6} {rate[c]:9.2f}")
     n_conv = int(np.sum(conv >= 0))
     conv_txt = (f"median epoch {int(np.median(conv[conv >= 0]))}" if n_conv else "none")
     task = cfg.task
@@ -76,6 +92,9 @@ def summary_table(result: training.Result) -> str:
         f"DeltaEpoch {cfg.delta_epoch or 'never'}, K {cfg.k}, LimitsV {list(cfg.limits_v)}",
         f"all {task.n_postures} postures stable: {int(np.sum(r.stable_share >= 1.0))}/{cfg.chains} chains; "
         f"median stable share {np.median(r.stable_share):.0%}",
+        f"all {task.n_postures} postures feasible (COM inside, no geom > {objective.FEASIBLE_DEPTH * 1000:g} mm under "
+        f"the floor, within the MJCF joint ranges): {int(np.sum(r.feasible_share >= 1.0))}/{cfg.chains} chains; "
+        f"median feasible share {np.median(r.feasible_share):.0%}",
         f"converged (best energy <= {cfg.target_energy:g}): {n_conv}/{cfg.chains} chains, {conv_txt}",
         f"worse moves accepted: {mean(rate)} over the run, {mean(last_rate)} in the last epoch",
         *([f"replica exchange: ladders of {cfg.ladder_rungs} rungs (T x 1 .. x {cfg.ladder_top:g}), swap rounds every "
@@ -88,6 +107,8 @@ def summary_table(result: training.Result) -> str:
         cost = objective.cost_model(evaluations, task.mlp.sizes[0], task.n_postures, task.hidden[0])
         lines.append(f"paper cost model (Eq. 2, ep = {evaluations:,} evaluations per chain): T_e = {cost:,} "
                      f"operations per chain, {cost * cfg.chains / max(result.seconds, 1e-9) / 1e9:,.1f} G/s over all chains")
+    differ = paper_differences(cfg)
+    lines.append("settings: the paper's" if not differ else f"settings differing from the paper's: {', '.join(differ)}")
     lines.append(f"run directory: {result.run_dir}")
     return "\n".join(lines)
 

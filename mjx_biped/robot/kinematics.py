@@ -18,7 +18,7 @@ projection along gravity onto the support plane (DESIGN.md §2.2).
 
 from __future__ import annotations
 
-from typing import Callable, Union
+from typing import Callable, Iterator, Union
 
 import jax
 import jax.numpy as jnp
@@ -122,6 +122,47 @@ def _hinge(axis: np.ndarray, s: jax.Array, c: jax.Array) -> Mat:
                        for j in range(3)) for i in range(3))
 
 
+def _checked(m: mujoco.MjModel, support: str) -> tuple[biped_model.Biped, dict[int, int]]:
+    """The biped's indices and the 20-vector slot of each hinge, after checking what the specialised FK assumes."""
+    if support not in biped_model.FEET:
+        raise ValueError(f"support must be one of {biped_model.FEET}, got {support!r}")
+    b = biped_model.index(m)
+    for j in range(m.njnt):
+        if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE and np.any(m.jnt_pos[j] != 0):
+            raise ValueError(f"joint {j}: the specialised FK needs hinge anchors at the body origin")
+    return b, {int(j): int(s) for s, j in enumerate(b.dof_joint) if j >= 0}
+
+
+def _frames(m: mujoco.MjModel, slot_of_joint: dict[int, int], postures: jax.Array) -> Iterator[tuple[int, Mat, Vec]]:
+    """``(body, rotation, position)`` of every body after the world, in body order, in the root body's frame."""
+    rot: dict[int, Mat] = {0: _const(np.eye(3))}
+    pos: dict[int, Vec] = {0: (0.0, 0.0, 0.0)}
+    for body in range(1, m.nbody):
+        parent = int(m.body_parentid[body])
+        r = _matmul(rot[parent], _quat_mat(m.body_quat[body]))
+        p = _add(pos[parent], _apply(rot[parent], _const(m.body_pos[body])))
+        for j in range(m.body_jntadr[body], m.body_jntadr[body] + m.body_jntnum[body]):
+            if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE:
+                q = postures[..., slot_of_joint[j]]
+                r = _matmul(r, _hinge(m.jnt_axis[j], *sincos(q)))
+        rot[body], pos[body] = r, p
+        yield body, r, p
+
+
+def _sole(m: mujoco.MjModel, b: biped_model.Biped, support: str, rot: dict[int, Mat], pos: dict[int, Vec]
+          ) -> tuple[Mat, Vec]:
+    """Rotation and position of the support sole's site."""
+    foot = int(b.foot_body[biped_model.FEET.index(support)])
+    sole = int(b.sole_site[biped_model.FEET.index(support)])
+    return (_matmul(rot[foot], _quat_mat(m.site_quat[sole])),
+            _add(pos[foot], _apply(rot[foot], _const(m.site_pos[sole]))))
+
+
+def _stack(values, postures: jax.Array) -> jax.Array:
+    shape = postures.shape[:-1]
+    return jnp.stack([jnp.broadcast_to(jnp.asarray(x, postures.dtype), shape) for x in values], -1)
+
+
 def make_com(m: mujoco.MjModel, support: str = "left") -> Callable[[jax.Array], jax.Array]:
     """Builds ``com(postures) -> [..., 3]``: the whole-body COM in the support-sole frame.
 
@@ -135,40 +176,87 @@ def make_com(m: mujoco.MjModel, support: str = "left") -> Callable[[jax.Array], 
       of ``model.DOF_NAMES``; the welded waist/neck slots are ignored) returning
       the COM ``[..., 3]`` (x, y in the support plane; z the height above the sole).
     """
-    if support not in biped_model.FEET:
-        raise ValueError(f"support must be one of {biped_model.FEET}, got {support!r}")
-    b = biped_model.index(m)
-    slot_of_joint = {int(j): int(s) for s, j in enumerate(b.dof_joint) if j >= 0}
-    foot = int(b.foot_body[biped_model.FEET.index(support)])
-    sole = int(b.sole_site[biped_model.FEET.index(support)])
-    for j in range(m.njnt):
-        if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE and np.any(m.jnt_pos[j] != 0):
-            raise ValueError(f"joint {j}: the specialised FK needs hinge anchors at the body origin")
-    mass = m.body_mass / m.body_subtreemass[b.root_body]
+    return make_geometry(m, support, geoms=False)
 
-    def com(postures: jax.Array) -> jax.Array:
-        rot: dict[int, Mat] = {0: _const(np.eye(3))}
-        pos: dict[int, Vec] = {0: (0.0, 0.0, 0.0)}
+
+def make_geometry(m: mujoco.MjModel, support: str = "left", geoms: bool = True) -> Callable[[jax.Array], jax.Array]:
+    """Builds ``geometry(postures)``: the COM ``[..., 3]`` and, with ``geoms``, the lowest point of every geom.
+
+    One pass of the specialised FK gives both.  With ``geoms`` it returns
+    ``(com [..., 3], lowest [..., G])``: for each of the G geoms of the robot
+    (``robot_geoms``; boxes and spheres), the height of its lowest point above
+    the support sole's plane (m; negative: below the floor when that sole is
+    flat on it).  Without, the COM alone, as ``make_com``.
+    """
+    b, slot_of_joint = _checked(m, support)
+    mass = m.body_mass / m.body_subtreemass[b.root_body]
+    ids = robot_geoms(m) if geoms else np.zeros(0, int)
+
+    def geometry(postures: jax.Array):
+        rot: dict[int, Mat] = {}
+        pos: dict[int, Vec] = {}
         weighted: Vec = (0.0, 0.0, 0.0)
-        for body in range(1, m.nbody):
-            parent = int(m.body_parentid[body])
-            r = _matmul(rot[parent], _quat_mat(m.body_quat[body]))
-            p = _add(pos[parent], _apply(rot[parent], _const(m.body_pos[body])))
-            for j in range(m.body_jntadr[body], m.body_jntadr[body] + m.body_jntnum[body]):
-                if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE:
-                    q = postures[..., slot_of_joint[j]]
-                    r = _matmul(r, _hinge(m.jnt_axis[j], *sincos(q)))
+        for body, r, p in _frames(m, slot_of_joint, postures):
             rot[body], pos[body] = r, p
             if mass[body] > 0:
                 xipos = _add(p, _apply(r, _const(m.body_ipos[body])))
                 weighted = _add(weighted, tuple(_mul(float(mass[body]), x) for x in xipos))
-        r_sole = _matmul(rot[foot], _quat_mat(m.site_quat[sole]))
-        p_sole = _add(pos[foot], _apply(rot[foot], _const(m.site_pos[sole])))
+        r_sole, p_sole = _sole(m, b, support, rot, pos)
         local = _apply_t(r_sole, tuple(_sum(w, _mul(-1.0, p)) for w, p in zip(weighted, p_sole)))
-        shape = postures.shape[:-1]
-        return jnp.stack([jnp.broadcast_to(jnp.asarray(x, postures.dtype), shape) for x in local], -1)
+        com = _stack(local, postures)
+        if not geoms:
+            return com
+        up = tuple(r_sole[i][2] for i in range(3))  # the sole's z axis in the root frame
+        return com, _stack([_lowest(m, g, rot, pos, p_sole, up) for g in ids], postures)
 
-    return com
+    return geometry
+
+
+def robot_geoms(m: mujoco.MjModel) -> np.ndarray:
+    """Ids of the robot's geoms (those on a body other than the world): boxes and spheres.
+
+    In the MJCF only the foot pads have contacts enabled; every geom counts
+    here, as the volume a real robot could not push into the floor.
+    """
+    ids = np.flatnonzero(m.geom_bodyid > 0)
+    shapes = (int(mujoco.mjtGeom.mjGEOM_BOX), int(mujoco.mjtGeom.mjGEOM_SPHERE))
+    for g in ids:
+        if int(m.geom_type[g]) not in shapes:
+            raise ValueError(f"geom {g}: the lowest-point FK handles boxes and spheres only")
+    return ids
+
+
+def _lowest(m: mujoco.MjModel, g: int, rot: dict[int, Mat], pos: dict[int, Vec], p_sole: Vec, up: Vec) -> Entry:
+    """Height of geom ``g``'s lowest point along the sole's axis ``up``: centre height − Σ_i |up·axis_i|·half_i
+    for a box, − radius for a sphere."""
+    body = int(m.geom_bodyid[g])
+    r = _matmul(rot[body], _quat_mat(m.geom_quat[g]))
+    centre = _add(pos[body], _apply(rot[body], _const(m.geom_pos[g])))
+    height = _sum(*(_mul(u, _sum(c, _mul(-1.0, s))) for u, c, s in zip(up, centre, p_sole)))
+    if int(m.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_SPHERE):
+        return _sum(height, -float(m.geom_size[g][0]))
+    reach = _apply_t(r, up)  # up in the geom's frame: the extent along up is Σ |reach_i|·half_i
+    return _sum(height, *(_mul(-float(m.geom_size[g][i]), _abs(reach[i])) for i in range(3)))
+
+
+def _abs(x: Entry) -> Entry:
+    return abs(x) if isinstance(x, float) else jnp.abs(x)
+
+
+def joint_ranges(m: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
+    """``(low, high)`` ``[20]`` of each DOF of the 20-vector from the MJCF's joint ranges (rad);
+    −inf, +inf for the welded waist/neck slots."""
+    b = biped_model.index(m)
+    low, high = np.full(len(b.dof_joint), -np.inf), np.full(len(b.dof_joint), np.inf)
+    for s, j in enumerate(b.dof_joint):
+        if j >= 0:
+            low[s], high[s] = m.jnt_range[j]
+    return low.astype(np.float32), high.astype(np.float32)
+
+
+def range_excess(postures: jax.Array, low: np.ndarray, high: np.ndarray) -> jax.Array:
+    """``[..., 20]``: how far each DOF lies outside its range ``[low, high]`` (rad; 0 inside)."""
+    return jnp.maximum(postures - high, 0.0) + jnp.maximum(low - postures, 0.0)
 
 
 def support_polygon(half_size: float = biped_model.SUPPORT_HALF_SIZE) -> np.ndarray:

@@ -61,7 +61,8 @@ def gather(sweep: Sweep, groups, results: dict[str, dict]) -> list[Setting]:
 
 
 SUMMARY_STATS = ("chains", "epochs", "run_seed", "best_energy_median", "best_energy_iqr", "best_energy_q25",
-                 "best_energy_q75", "stable_share", "all_stable_share", "converge_epoch_median",
+                 "best_energy_q75", "stable_share", "all_stable_share", "feasible_share", "all_feasible_share",
+                 "converge_epoch_median",
                  "converge_epoch_ci_low", "converge_epoch_ci_high", "converged_share", "worse_acceptance_start",
                  "worse_acceptance_end", "worse_acceptance_all", "temperature_start", "temperature_end")
 
@@ -78,6 +79,8 @@ def summary_row(s: Setting) -> dict:
         "best_energy_median": q50, "best_energy_iqr": q75 - q25, "best_energy_q25": q25, "best_energy_q75": q75,
         "stable_share": float(np.mean(d["final_stable_share"])),
         "all_stable_share": float(np.mean(d["final_stable_share"] >= 1.0)),
+        "feasible_share": float(np.mean(d["final_feasible_share"])),
+        "all_feasible_share": float(np.mean(d["final_feasible_share"] >= 1.0)),
         "converge_epoch_median": float(np.median(conv)), "converge_epoch_ci_low": lo, "converge_epoch_ci_high": hi,
         "converged_share": float(np.mean(d["converged_epoch"] >= 0)),
         "worse_acceptance_start": pooled_rate(d["worse_accepted"][:w], d["worse"][:w]),
@@ -264,14 +267,14 @@ def _table(sweep: Sweep, settings: list[Setting], rows: list[dict]) -> list[str]
     """The table of all settings and the fields common to them."""
     lines = ["", "## All settings", "",
              "| setting | converged | epochs to converge, median [95 % CI] | best energy, median (IQR) | stable postures "
-             "| worse accepted, start → end |", "|---|---|---|---|---|---|"]
+             "| feasible postures | worse accepted, start → end |", "|---|---|---|---|---|---|---|"]
     for s in settings:
         r = rows[s.index]
         e = s.config.epochs
         lines.append(f"| {s.label} | {r['converged_share']:.0%} | {_epochs_text(r['converge_epoch_median'], e)} "
                      f"[{_epochs_text(r['converge_epoch_ci_low'], e)}, {_epochs_text(r['converge_epoch_ci_high'], e)}] "
                      f"| {r['best_energy_median']:.4f} ({r['best_energy_iqr']:.4f}) | {r['stable_share']:.0%} "
-                     f"| {r['worse_acceptance_start']:.1%} → {r['worse_acceptance_end']:.1%} |")
+                     f"| {r['feasible_share']:.0%} | {r['worse_acceptance_start']:.1%} → {r['worse_acceptance_end']:.1%} |")
     lines += ["", f"Common to all settings: {_common(sweep)}. Each row can be rerun alone with "
               "`python -m mjx_biped.anneal --seed <run_seed>` and its fields (run_seed is in summary.csv).", ""]
     return lines

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 
 from mjx_biped.engine import sa
 from mjx_biped.engine.schedule import make_schedule
+from mjx_biped.runs import fields
 from mjx_biped.runs.fields import ConfigError, check, param
 from mjx_biped.runs.rundir import JsonConfig
 from mjx_biped.tasks.offline import objective
@@ -64,6 +65,18 @@ class RunConfig(JsonConfig):
                               identity=False)
     checkpoint_every: int = param(100, help="epochs between orbax checkpoints, saved at the end of the chunk that "
                                   "reaches each multiple and at the end", low=1, resumable=True, identity=False)
+    energy: str = param("paper", group="beyond", choices=objective.ENERGIES,
+                        help="what is annealed: 'paper' = Eq. 3; 'feasible' = Eq. 3 + --posture-weight x RMS posture "
+                             "error (rad) + --floor-weight x floor depth (m) + --range-weight x joint-range excess "
+                             "(rad). A shape: settings of different energies compile apart")
+    posture_weight: float = param(0.1, group="beyond", low=0.0, traced=True,
+                                  help="feasible energy: weight per rad of RMS posture error per joint")
+    floor_weight: float = param(10.0, group="beyond", low=0.0, traced=True,
+                                help="feasible energy: weight per m of the deepest geom point below the support sole "
+                                     "(mean over postures)")
+    range_weight: float = param(1.0, group="beyond", low=0.0, traced=True,
+                                help="feasible energy: weight per rad of joint-range excess (MJCF ranges, summed over "
+                                     "joints, mean over postures)")
     t0_acceptance: float = param(
         0.0, flag="--auto-T0", group="beyond", metavar="SHARE", low=0.0, high=1.0, high_open=True, note="0 = off",
         help="choose T0 so that this share (e.g. 0.8) of worse proposals is accepted at the start, measured on "
@@ -94,7 +107,7 @@ class RunConfig(JsonConfig):
 
     @property
     def task(self) -> objective.Task:
-        return objective.Task(hidden=tuple(self.hidden))
+        return objective.Task(hidden=tuple(self.hidden), energy=self.energy)
 
     @property
     def engine(self) -> sa.Config:
@@ -109,7 +122,27 @@ class RunConfig(JsonConfig):
         """
         t0 = 0.0 if self.greedy else (self.t0 if t0 is None else t0)
         t_reheat = 0.0 if self.greedy else (t0 if self.t_reheat is None else self.t_reheat)
-        return jax.tree.map(lambda x: x[None], sa_settings(self, t0, t_reheat, self.target_energy))
+        settings = sa_settings(self, t0, t_reheat, self.target_energy)
+        if self.energy == "feasible":
+            settings = settings._replace(task=objective.make_weights(
+                self.alpha, self.beta, self.limits_w, (self.posture_weight, self.floor_weight, self.range_weight)))
+        return jax.tree.map(lambda x: x[None], settings)
+
+
+# The CLI's default (``python -m mjx_biped.anneal``; ``--paper`` runs the RunConfig defaults, the paper's
+# settings): the configuration measured to converge (README "Offline training": 64 chains, 2000 epochs,
+# 60/64 with all 50 postures stable in 52 s on the 2-core machine, against 0/64 for the paper's settings).
+CONVERGING: dict = {"t0": 1e-4, "limits_v": (-0.2, 0.2), "epochs": 2000}
+
+
+def paper_differences(config: RunConfig) -> list[str]:
+    """``"--flag value (paper: x)"`` for each field that changes a chain's trajectory and differs from the
+    paper's setting (the ``RunConfig`` default), plus ``--epochs``."""
+    default = RunConfig()
+    names = [n for n in fields.identity_fields(RunConfig) | {"epochs"} if getattr(config, n) != getattr(default, n)]
+    order = [f.name for f in dataclasses.fields(RunConfig)]
+    return [f"{fields.flag(RunConfig, n)} {fields.show(getattr(config, n))} (paper: "
+            f"{fields.show(getattr(default, n))})" for n in sorted(names, key=order.index)]
 
 
 def sa_settings(config, t0: float, t_reheat: float | None, target_energy: float) -> sa.Settings:

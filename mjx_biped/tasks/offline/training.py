@@ -36,7 +36,8 @@ MAX_PILOT_STEP = math.log(1000.0)  # the most one pilot may change log T0
 METRIC_FIELDS = ("epoch", "chain", "temperature", "energy", "best_energy", "accepted", "worse",
                  "worse_accepted")
 SUMMARY_FIELDS = ("chain", "best_energy", "error_equal", "error_cm", "stable_share", "max_excursion",
-                  "converged_epoch", "worse_acceptance", "last_worse_acceptance")
+                  "converged_epoch", "worse_acceptance", "last_worse_acceptance", "feasible_share", "min_clearance",
+                  "max_range_excess", "posture_rms")
 
 
 class Result(NamedTuple):
@@ -131,6 +132,11 @@ def make_exchange(config: RunConfig) -> Callable[..., tuple[sa.ChainState, jax.A
     return jax.jit(lambda st, se: exchange.exchange_round(st, se, config.ladder_rungs, config.exchange_every))
 
 
+def batch_report(report_fn: Callable[..., objective.Report]) -> Callable[..., objective.Report]:
+    """``report_fn`` compiled over settings × chains: ``(params [S, C, P], weights [S]) -> Report [S, C]``."""
+    return jax.jit(jax.vmap(jax.vmap(report_fn, (0, None)), (0, 0)))
+
+
 def abstract_state(config: RunConfig, runner: sa.Runner | None = None) -> sa.ChainState:
     """Shapes and dtypes of the engine state of ``config`` (the checkpoint restore target)."""
     runner = make_engine(config)[0] if runner is None else runner
@@ -209,7 +215,8 @@ def _write_summary(path: pathlib.Path, state: sa.ChainState, report: objective.R
     state = host_state(state)
     cols = [np.arange(state.epoch.shape[1]), report.energy, report.error_equal, report.error_cm,
             report.stable_share, report.max_excursion, state.converged_epoch[0],
-            sa.acceptance_rate(state.worse_accepted[0], state.worse[0]), sa.acceptance_rate(last.worse_accepted, last.worse)]
+            sa.acceptance_rate(state.worse_accepted[0], state.worse[0]), sa.acceptance_rate(last.worse_accepted, last.worse),
+            report.feasible_share, report.min_clearance, report.max_range_excess, report.posture_rms]
     rundir.write_csv(path, SUMMARY_FIELDS, ([f"{x:.7g}" if isinstance(x, np.floating) else int(x) for x in row]
                                             for row in zip(*(np.asarray(c) for c in cols))))
 
@@ -255,8 +262,7 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
                         checkpoint=loop.Checkpointing(every=config.checkpoint_every, save=ckpt.save), progress=bar)
     seconds = time.perf_counter() - t_start
     state, info = done.state, done.outputs
-    report = jax.tree.map(lambda x: np.asarray(x)[0],
-                          jax.jit(jax.vmap(jax.vmap(report_fn, (0, None)), (0, 0)))(state.best_params, settings.task))
+    report = jax.tree.map(lambda x: np.asarray(x)[0], batch_report(report_fn)(state.best_params, settings.task))
     last = (jax.tree.map(lambda x: x[-1, 0], info) if info is not None
             else sa.EpochInfo(**{f: np.zeros(config.chains) for f in sa.EpochInfo._fields}))
     _write_summary(rd / "summary.csv", state, report, last)
@@ -276,6 +282,8 @@ class Controllers(NamedTuple):
       best_energy: ``[S, C]`` their energies.
       epoch: epochs the checkpoint had run.
       config: the run's configuration.
+      report: ``[S, C]`` what each controller achieves (``objective.Report``: the stable and the
+        feasible share of its output postures, floor clearance, joint-range excess, …).
     """
 
     mlp: MLP
@@ -283,6 +291,7 @@ class Controllers(NamedTuple):
     best_energy: jax.Array
     epoch: int
     config: RunConfig
+    report: objective.Report
 
     def __call__(self, x: jax.Array) -> jax.Array:
         """All controllers on ``x [..., 20]`` → ``[S, C, ..., 20]``."""
@@ -302,10 +311,12 @@ def load_controllers(run_dir: str | pathlib.Path, step: int | None = None) -> Co
     """
     run_dir = pathlib.Path(run_dir)
     config = load_config(run_dir)
+    runner, report_fn = make_engine(config)
     with Checkpoints(run_dir / "checkpoints", create=False) as ckpt:
-        state = ckpt.restore(abstract_state(config), step)
+        state = ckpt.restore(abstract_state(config, runner), step)
+    report = jax.tree.map(np.asarray, batch_report(report_fn)(state.best_params, config.settings().task))
     return Controllers(mlp=config.task.mlp, params=state.best_params, best_energy=state.best_energy,
-                       epoch=_epoch_of(state), config=config)
+                       epoch=_epoch_of(state), config=config, report=report)
 
 
 __all__ = ["RunConfig", "ConfigError", "CheckpointError", "Result", "train", "start", "load_config",
