@@ -61,3 +61,53 @@ def test_identity_network_is_exact_but_unstable(task_fns):
     assert float(r.error_equal) < 2e-4
     assert float(r.stable_share) == 0.0
     assert float(r.error_cm) > 0.1
+
+
+@pytest.fixture(scope="module")
+def feasible_problem():
+    return objective.make(objective.Task(energy="feasible"))
+
+
+def test_feasible_energy_is_eq3_plus_its_penalties(task_fns, feasible_problem, mj_model):
+    task, paper, _ = task_fns
+    w = objective.make_weights(0.75, 0.25, (-2.0, 2.0), (0.1, 10.0, 1.0))
+    theta = task.mlp.init(jax.random.key(3), w.limits_w)
+    x = jnp.asarray(task.postures())
+    out = np.asarray(task.mlp.apply(theta, x), np.float64)
+    lowest = np.asarray(kinematics.make_geometry(mj_model)(jnp.asarray(out, jnp.float32))[1])
+    low, high = kinematics.joint_ranges(mj_model)
+    depth = np.mean(np.maximum(-lowest.min(-1), 0))
+    excess = np.mean(np.sum(np.maximum(out - high, 0) + np.maximum(low - out, 0), -1))
+    rms = np.sqrt(np.mean((out - task.postures()) ** 2))
+    want = float(paper(theta, w)) + 0.1 * rms + 10.0 * depth + 1.0 * excess
+    assert depth > 0 and excess > 0  # a random network's postures go through the floor and out of range
+    assert float(jax.jit(feasible_problem.energy)(theta, w)) == pytest.approx(want, rel=1e-5)
+
+
+def test_feasible_energy_keeps_the_rank1_path(task_fns, feasible_problem):
+    task = task_fns[0]
+    w = objective.make_weights(penalty=(0.1, 10.0, 1.0))
+    theta = task.mlp.init(jax.random.key(4), w.limits_w)
+    inc = feasible_problem.incremental
+    e0, cache = jax.jit(inc.prepare)(theta, w)
+    idx, step = jnp.array([17]), jnp.array([0.3])
+    e1, _ = jax.jit(inc.propose)(cache, theta, idx, step, w)
+    assert float(e0) == pytest.approx(float(feasible_problem.energy(theta, w)), rel=1e-6)
+    assert float(e1) == pytest.approx(float(feasible_problem.energy(theta.at[idx].add(step), w)), rel=1e-5)
+
+
+def test_report_says_which_postures_are_feasible(task_fns):
+    """A network that copies its input stands upright, within ranges, but its COM is outside.
+
+    Its lowest point is the raised foot's inner edge, a few mm under the floor while the hip roll opens
+    (0.085·sin q − 1 m·(1 − cos q) peaks near 4 mm): inside the 5 mm tolerance.
+    """
+    task, _, report = task_fns
+    theta = jnp.asarray(np.concatenate([np.eye(20).ravel() * 1e-3, np.zeros(20), np.eye(20).ravel() * 1e3,
+                                        np.zeros(20)]), jnp.float32)
+    r = report(theta, objective.make_weights())
+    assert -objective.FEASIBLE_DEPTH < float(r.min_clearance) < -0.003 and float(r.max_range_excess) == 0.0
+    assert float(r.feasible_share) == float(r.stable_share) == 0.0
+    assert float(r.posture_rms) < 1e-2
+    random = report(task.mlp.init(jax.random.key(3), jnp.array([-2.0, 2.0])), objective.make_weights())
+    assert float(random.min_clearance) < -0.005 and float(random.feasible_share) == 0.0

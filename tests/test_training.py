@@ -115,6 +115,8 @@ def test_load_controllers_returns_the_best_networks(full_run, task_fns):
     e = jax.vmap(energy, (0, None))(ctrl.params[0], w)
     np.testing.assert_allclose(np.asarray(e), np.asarray(ctrl.best_energy[0]), rtol=1e-5)
     assert ctrl(task.postures()).shape == (1, 4, 50, 20)
+    for name in ("stable_share", "feasible_share", "min_clearance", "max_range_excess"):
+        np.testing.assert_array_equal(getattr(ctrl.report, name)[0], getattr(full_run.report, name))
 
 
 def test_greedy_run_never_accepts_worse(tmp_path):
@@ -160,6 +162,10 @@ def run_cli(capsys, *args):
     (["--ladder-rungs", "4", "--ladder-top", "0.5"], "--ladder-top"),
     (["--exchange-every", "5"], "--ladder-rungs"),
     (["--ladder-rungs", "4", "--exchange-every", "-1"], "--exchange-every"),
+    (["--energy", "physical"], "--energy"),
+    (["--floor-weight", "-1"], "--floor-weight"),
+    (["--range-weight", "inf"], "--range-weight"),
+    (["--posture-weight", "nan"], "--posture-weight"),
 ])
 def test_bad_values_exit_2_with_one_line(capsys, tmp_path, args, needle):
     code, err = run_cli(capsys, "--run-dir", str(tmp_path / "new"), *args)
@@ -240,6 +246,19 @@ def test_cli_runs_and_prints_the_summary(capsys, tmp_path):
                         "--chunk-epochs", "5", "--checkpoint-every", "5", "--no-progress"])
     out = capsys.readouterr().out
     assert code == 0
-    for needle in ("best #", "median #", "worst #", "stable", "converged", "worse moves accepted",
+    for needle in ("best #", "median #", "worst #", "stable", "feasible", "converged", "worse moves accepted",
                    "Eq. 2", str(tmp_path)):
         assert needle in out
+    # without --paper: the converging default, and the summary says how it differs from the paper
+    assert "--T0 0.0001 (paper: 1000)" in out and "--limits-v -0.2,0.2 (paper: -0.5,0.5)" in out
+    assert training.load_config(tmp_path).t0 == 1e-4
+
+
+def test_paper_flag_gives_the_papers_settings_and_flags_override_it(capsys, tmp_path):
+    code = anneal.main(["--paper", "--run-dir", str(tmp_path), "--epochs", "5", "--chains", "4", "-K", "10",
+                        "--T0", "5", "--no-progress"])
+    out = capsys.readouterr().out
+    cfg = training.load_config(tmp_path)
+    assert code == 0 and cfg == training.RunConfig(epochs=5, chains=4, k=10, t0=5.0)
+    line = next(x for x in out.splitlines() if x.startswith("settings differing"))
+    assert "--T0 5 (paper: 1000)" in line and "--limits-v" not in line and "-K 10 (paper: 100)" in line
