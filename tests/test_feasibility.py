@@ -1,5 +1,7 @@
 """Feasibility of postures: the FK's lowest geom points against MuJoCo's ``mj_forward``, the joint ranges."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -7,6 +9,7 @@ import numpy as np
 import pytest
 
 from mjx_biped.robot import kinematics, model
+from mjx_biped.tasks.offline import training
 
 
 def mujoco_lowest_in_sole(m, posture, foot=0):
@@ -57,3 +60,21 @@ def test_range_excess_against_the_mjcf_ranges(mj_model):
     x[knee], x[welded] = -0.5, 7.0
     excess = np.asarray(kinematics.range_excess(jnp.asarray(x), low, high))
     assert excess[knee] == pytest.approx(0.5) and np.count_nonzero(excess) == 1
+
+
+FEASIBLE = training.RunConfig(energy="feasible", chains=2, epochs=6, k=4, hidden=(3,), t0=0.05, temp_var=2,
+                              chunk_epochs=6, checkpoint_every=6)
+
+
+@pytest.mark.parametrize("name,values", [("posture_weight", (0.1, 3.0)), ("floor_weight", (10.0, 0.0)),
+                                         ("range_weight", (1.0, 5.0))])
+def test_penalty_weights_are_traced(name, values):
+    """Feasible-energy configs that differ in one penalty weight run stacked through one runner, each row as
+    its own single run, and the weight changes the run."""
+    runner, _ = training.make_engine(FEASIBLE)
+    starts = [training.start(dataclasses.replace(FEASIBLE, **{name: v}), runner) for v in values]
+    singles = [np.asarray(runner.run(state, settings, n_epochs=6)[0].best_energy) for settings, state in starts]
+    settings, state = (jax.tree.map(lambda *x: jnp.concatenate(x, 0), *parts) for parts in zip(*starts))
+    both = np.asarray(runner.run(state, settings, n_epochs=6)[0].best_energy)
+    np.testing.assert_array_equal(both, np.concatenate(singles, 0))
+    assert not np.array_equal(*singles)
