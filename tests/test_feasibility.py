@@ -67,7 +67,7 @@ FEASIBLE = training.RunConfig(energy="feasible", chains=2, epochs=6, k=4, hidden
 
 
 @pytest.mark.parametrize("name,values", [("posture_weight", (0.1, 3.0)), ("floor_weight", (10.0, 0.0)),
-                                         ("range_weight", (1.0, 5.0))])
+                                         ("range_weight", (1.0, 5.0)), ("support_weight", (10.0, 0.0))])
 def test_penalty_weights_are_traced(name, values):
     """Feasible-energy configs that differ in one penalty weight run stacked through one runner, each row as
     its own single run, and the weight changes the run."""

@@ -57,7 +57,8 @@ def _stack(*trees):
 
 def test_the_sweep_lists_are_derived():
     # the feasible energy's weights: tests/test_feasibility.py (they change nothing under the paper's energy)
-    assert fields.traced_fields(RunConfig) == frozenset(VARIANTS) | {"posture_weight", "floor_weight", "range_weight"}
+    assert fields.traced_fields(RunConfig) == frozenset(VARIANTS) | {
+        "posture_weight", "floor_weight", "range_weight", "support_weight"}
     assert set(RunConfig.__dataclass_fields__) - fields.identity_fields(RunConfig) == {
         "seed", "chains", "epochs", "chunk_epochs", "checkpoint_every", "target_energy"}
     assert fields.resumable(RunConfig) == {"epochs", "chunk_epochs", "checkpoint_every"}

@@ -70,23 +70,25 @@ def feasible_problem():
 
 def test_feasible_energy_is_eq3_plus_its_penalties(task_fns, feasible_problem, mj_model):
     task, paper, _ = task_fns
-    w = objective.make_weights(0.75, 0.25, (-2.0, 2.0), (0.1, 10.0, 1.0))
+    w = objective.make_weights(0.75, 0.25, (-2.0, 2.0), (0.1, 10.0, 1.0, 3.0))
     theta = task.mlp.init(jax.random.key(3), w.limits_w)
     x = jnp.asarray(task.postures())
     out = np.asarray(task.mlp.apply(theta, x), np.float64)
     lowest = np.asarray(kinematics.make_geometry(mj_model)(jnp.asarray(out, jnp.float32))[1])
+    com = np.asarray(kinematics.make_com(mj_model)(jnp.asarray(out, jnp.float32)))
+    outside = np.mean(np.maximum(np.max(np.abs(com[:, :2]), -1) - model.SUPPORT_HALF_SIZE, 0))
     low, high = kinematics.joint_ranges(mj_model)
     depth = np.mean(np.maximum(-lowest.min(-1), 0))
     excess = np.mean(np.sum(np.maximum(out - high, 0) + np.maximum(low - out, 0), -1))
     rms = np.sqrt(np.mean((out - task.postures()) ** 2))
-    want = float(paper(theta, w)) + 0.1 * rms + 10.0 * depth + 1.0 * excess
-    assert depth > 0 and excess > 0  # a random network's postures go through the floor and out of range
+    want = float(paper(theta, w)) + 0.1 * rms + 10.0 * depth + 1.0 * excess + 3.0 * outside
+    assert depth > 0 and excess > 0 and outside > 0  # a random network's postures go through the floor and out of range
     assert float(jax.jit(feasible_problem.energy)(theta, w)) == pytest.approx(want, rel=1e-5)
 
 
 def test_feasible_energy_keeps_the_rank1_path(task_fns, feasible_problem):
     task = task_fns[0]
-    w = objective.make_weights(penalty=(0.1, 10.0, 1.0))
+    w = objective.make_weights(penalty=(0.1, 10.0, 1.0, 10.0))
     theta = task.mlp.init(jax.random.key(4), w.limits_w)
     inc = feasible_problem.incremental
     e0, cache = jax.jit(inc.prepare)(theta, w)

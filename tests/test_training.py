@@ -262,3 +262,19 @@ def test_paper_flag_gives_the_papers_settings_and_flags_override_it(capsys, tmp_
     assert code == 0 and cfg == training.RunConfig(epochs=5, chains=4, k=10, t0=5.0)
     line = next(x for x in out.splitlines() if x.startswith("settings differing"))
     assert "--T0 5 (paper: 1000)" in line and "--limits-v" not in line and "-K 10 (paper: 100)" in line
+
+
+def test_polish_lowers_the_best_and_chunking_cannot_move_it(tmp_path):
+    cfg = training.RunConfig(epochs=5, polish_every=5, polish_steps=20, **SMALL)
+    plain = training.train(training.RunConfig(epochs=5, **SMALL), tmp_path / "plain", progress=False)
+    polished = training.train(cfg, tmp_path / "polished", progress=False)
+    before, after = (np.asarray(r.state.best_energy)[0] for r in (plain, polished))
+    assert polished.polishes == 1 and np.all(after <= before) and np.any(after < before)
+    moved = (after < before)[:, None]  # a polished chain moves to its polished best; the others stay put
+    np.testing.assert_array_equal(np.asarray(polished.state.params)[0], np.where(
+        moved, np.asarray(polished.state.best_params)[0], np.asarray(plain.state.params)[0]))
+    longer = training.RunConfig(**{**cfg.__dict__, "epochs": 10})
+    a = training.train(longer, tmp_path / "a", progress=False)
+    b = training.train(training.RunConfig(**{**longer.__dict__, "chunk_epochs": 3}), tmp_path / "b", progress=False)
+    states_equal(a.state, b.state)
+    assert a.polishes == b.polishes == 2

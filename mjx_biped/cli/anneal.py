@@ -24,7 +24,7 @@ from mjx_biped.runs.checkpoint import CheckpointError
 from mjx_biped.tasks.offline import objective, training
 from mjx_biped.tasks.offline.config import CONVERGING, paper_differences
 
-TITLES = {"run": "run", "sa": "annealing (paper symbols; paper values are the defaults)",
+TITLES = {"run": "run", "sa": "annealing (paper symbols; the defaults shown are the paper's, which --paper runs)",
           "beyond": "beyond the paper"}
 
 
@@ -100,6 +100,9 @@ def summary_table(result: training.Result) -> str:
         *([f"replica exchange: ladders of {cfg.ladder_rungs} rungs (T x 1 .. x {cfg.ladder_top:g}), swap rounds every "
            f"{cfg.exchange_every} epochs: {result.swaps[1]:,} of {result.swaps[0]:,} proposed swaps accepted in this call"]
           if cfg.exchange_every else []),
+        *([f"local polish: {result.polishes} rounds of {cfg.polish_steps} Adam steps (lr {cfg.polish_lr:g}) from each "
+           f"chain's best, {result.polishes * (cfg.polish_steps + 1):,} gradient evaluations per chain in this call "
+           "(in the time below)"] if cfg.polish_every else []),
         f"this call: {n_props:,} proposals in {result.seconds:.1f} s "
         f"({n_props / max(result.seconds, 1e-9):,.0f} proposals/s, compile and checkpoints included)",
     ]

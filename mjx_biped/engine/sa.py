@@ -24,6 +24,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 from mjx_biped.engine import runner
 from mjx_biped.engine.keys import PROBE_TAG
@@ -338,3 +339,40 @@ def make_runner(kernel: Kernel, chain_block: int = 32) -> Runner:
         return jax.vmap(jax.vmap(one, in_axes=(0, None)), in_axes=(0, 0))(state, settings)
 
     return Runner(init=jax.jit(_batched(kernel.init)), run=run, probe=None if kernel.probe is None else probe)
+
+
+def make_polish(energy: Energy, steps: int, learning_rate: float) -> Callable[[ChainState, Settings], ChainState]:
+    """Local polishing of every chain's best (the idea of ``scipy.optimize.dual_annealing``): SA finds the
+    basin, ``steps`` Adam steps (optax) descend it.
+
+    Returns ``polish(state [S, C], settings [S]) -> state``, compiled: from each chain's ``best_params``,
+    Adam runs ``steps`` gradient steps (``steps`` + 1 energy evaluations with the last point's); where the
+    lowest energy seen is below ``best_energy``, the chain moves there (current and best parameters) and
+    a chain newly at or below the target energy converges at its current epoch.
+    """
+    opt = optax.adam(learning_rate)
+
+    def descend(params, task):
+        def step(carry, _):
+            p, moments, best_p, best_e = carry
+            e, g = jax.value_and_grad(energy)(p, task)
+            better = e < best_e  # a NaN energy is never better
+            updates, moments = opt.update(g, moments, p)
+            return (optax.apply_updates(p, updates), moments, jnp.where(better, p, best_p),
+                    jnp.where(better, e, best_e)), None
+
+        (p, _, best_p, best_e), _ = jax.lax.scan(step, (params, opt.init(params), params, jnp.inf), None,
+                                                 length=steps)
+        e = energy(p, task)
+        return jnp.where(e < best_e, p, best_p), jnp.minimum(best_e, jnp.where(jnp.isnan(e), jnp.inf, e))
+
+    def polish_chain(state: ChainState, settings: Settings) -> ChainState:
+        params, e = descend(state.best_params, settings.task)
+        better = e < state.best_energy
+        pick = lambda new, old: jnp.where(better, new, old)
+        newly = (state.converged_epoch < 0) & (pick(e, state.best_energy) <= settings.target_energy)
+        return state._replace(params=pick(params, state.params), energy=pick(e, state.energy),
+                              best_params=pick(params, state.best_params), best_energy=pick(e, state.best_energy),
+                              converged_epoch=jnp.where(newly, state.epoch, state.converged_epoch))
+
+    return jax.jit(jax.vmap(jax.vmap(polish_chain, in_axes=(0, None)), in_axes=(0, 0)))

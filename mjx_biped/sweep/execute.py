@@ -56,7 +56,7 @@ def run_group(sweep: Sweep, group: Group, on_chunk: Callable[[int], None] = lamb
     static = group.static
     infos = []  # one host copy per chunk, leaves [n, S, C]
     state = loop.run(state, 0, static.epochs, training.chunk_runner(runner, settings), training.chunk_rule(static),
-                     sink=lambda epoch, info: infos.append(info), after_chunk=training.swap_rounds(static, settings),
+                     sink=lambda epoch, info: infos.append(info), after_chunk=training.between_chunks(static, settings),
                      progress=lambda n, st, info: on_chunk(n * len(runs) * static.chains * static.k)).state
     real = len(group.members)
     info = jax.tree.map(lambda *xs: np.moveaxis(np.concatenate(xs, 0), 0, 1)[:real], *infos)  # [S, E, C]

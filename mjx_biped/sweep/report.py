@@ -276,7 +276,7 @@ def _table(sweep: Sweep, settings: list[Setting], rows: list[dict]) -> list[str]
                      f"| {r['best_energy_median']:.4f} ({r['best_energy_iqr']:.4f}) | {r['stable_share']:.0%} "
                      f"| {r['feasible_share']:.0%} | {r['worse_acceptance_start']:.1%} → {r['worse_acceptance_end']:.1%} |")
     lines += ["", f"Common to all settings: {_common(sweep)}. Each row can be rerun alone with "
-              "`python -m mjx_biped.anneal --seed <run_seed>` and its fields (run_seed is in summary.csv).", ""]
+              "`python -m mjx_biped.anneal --paper --seed <run_seed>` and its fields (run_seed is in summary.csv).", ""]
     return lines
 
 

@@ -68,8 +68,9 @@ class RunConfig(JsonConfig):
     energy: str = param("paper", group="beyond", choices=objective.ENERGIES,
                         help="what is annealed: 'paper' = Eq. 3; 'feasible' = Eq. 3 + --posture-weight x RMS posture "
                              "error (rad) + --floor-weight x floor depth (m) + --range-weight x joint-range excess "
-                             "(rad). A shape: settings of different energies compile apart")
-    posture_weight: float = param(0.1, group="beyond", low=0.0, traced=True,
+                             "(rad) + --support-weight x COM excursion beyond the support square (m). A shape: "
+                             "settings of different energies compile apart")
+    posture_weight: float = param(0.02, group="beyond", low=0.0, traced=True,
                                   help="feasible energy: weight per rad of RMS posture error per joint")
     floor_weight: float = param(10.0, group="beyond", low=0.0, traced=True,
                                 help="feasible energy: weight per m of the deepest geom point below the support sole "
@@ -77,6 +78,16 @@ class RunConfig(JsonConfig):
     range_weight: float = param(1.0, group="beyond", low=0.0, traced=True,
                                 help="feasible energy: weight per rad of joint-range excess (MJCF ranges, summed over "
                                      "joints, mean over postures)")
+    support_weight: float = param(10.0, group="beyond", low=0.0, traced=True,
+                                  help="feasible energy: weight per m of COM excursion beyond the support square "
+                                       "(mean over postures)")
+    polish_every: int = param(0, group="beyond", metavar="N", low=0, note="0 = off",
+                              help="every N epochs, polish each chain's best by --polish-steps Adam steps and move the "
+                                   "chain there where it is lower (dual annealing's local search; 0: never)")
+    polish_steps: int = param(100, group="beyond", metavar="S", low=1,
+                              help="Adam steps of one polish (S + 1 gradient evaluations per chain, counted)")
+    polish_lr: float = param(0.01, group="beyond", metavar="LR", low=0.0, low_open=True,
+                             help="Adam's learning rate in a polish")
     t0_acceptance: float = param(
         0.0, flag="--auto-T0", group="beyond", metavar="SHARE", low=0.0, high=1.0, high_open=True, note="0 = off",
         help="choose T0 so that this share (e.g. 0.8) of worse proposals is accepted at the start, measured on "
@@ -125,23 +136,25 @@ class RunConfig(JsonConfig):
         settings = sa_settings(self, t0, t_reheat, self.target_energy)
         if self.energy == "feasible":
             settings = settings._replace(task=objective.make_weights(
-                self.alpha, self.beta, self.limits_w, (self.posture_weight, self.floor_weight, self.range_weight)))
+                self.alpha, self.beta, self.limits_w, (self.posture_weight, self.floor_weight, self.range_weight, self.support_weight)))
         return jax.tree.map(lambda x: x[None], settings)
 
 
 # The CLI's default (``python -m mjx_biped.anneal``; ``--paper`` runs the RunConfig defaults, the paper's
-# settings): the configuration measured to converge (README "Offline training": 64 chains, 2000 epochs,
-# 60/64 with all 50 postures stable in 52 s on the 2-core machine, against 0/64 for the paper's settings).
-CONVERGING: dict = {"t0": 1e-4, "limits_v": (-0.2, 0.2), "epochs": 2000}
+# settings): the configuration measured to converge (README "Offline training"; 64 chains on the 2-core
+# machine: T0 1e-4 and LimitsV ±0.2 alone, 60/64 with all 50 postures stable in 52 s; with a polish of
+# 100 Adam steps every 100 epochs, 63/64 all stable and 56/64 converged in 35 s; the paper's: 0/64).
+CONVERGING: dict = {"t0": 1e-4, "limits_v": (-0.2, 0.2), "epochs": 2000, "polish_every": 100}
 
 
 def paper_differences(config: RunConfig) -> list[str]:
     """``"--flag value (paper: x)"`` for each field that changes a chain's trajectory and differs from the
-    paper's setting (the ``RunConfig`` default), plus ``--epochs``."""
+    paper's setting (the ``RunConfig`` default), plus ``--epochs``; "(default: x)" for fields beyond the paper."""
     default = RunConfig()
     names = [n for n in fields.identity_fields(RunConfig) | {"epochs"} if getattr(config, n) != getattr(default, n)]
     order = [f.name for f in dataclasses.fields(RunConfig)]
-    return [f"{fields.flag(RunConfig, n)} {fields.show(getattr(config, n))} (paper: "
+    said = lambda n: "default" if fields.declaration(RunConfig, n).group == "beyond" else "paper"
+    return [f"{fields.flag(RunConfig, n)} {fields.show(getattr(config, n))} ({said(n)}: "
             f"{fields.show(getattr(default, n))})" for n in sorted(names, key=order.index)]
 
 

@@ -7,8 +7,8 @@ joint at 0.  A 20 → 20 MLP must output postures that stay close to its inputs
 ``error = α·error_equal + β·error_cm`` (α = 0.75, β = 0.25).
 
 Beyond the paper, the ``feasible`` energy adds to Eq. 3 a posture error per
-joint (RMS, rad) and penalties for floor penetration and joint-range excess
-(``Penalties``), and every report says which output postures a robot could
+joint (RMS, rad) and penalties for floor penetration, joint-range excess and
+COM excursion beyond the support square (``Penalties``), and every report says which output postures a robot could
 take (``FEASIBLE_DEPTH``).
 """
 
@@ -70,11 +70,13 @@ class Penalties(NamedTuple):
       posture: per rad of RMS posture error over the m·n outputs.
       floor: per m of the deepest geom point below the support sole's plane (mean over postures).
       joint_range: per rad of joint-range excess, summed over the joints (mean over postures).
+      support: per m of COM excursion beyond the support square (mean over postures; 0 inside).
     """
 
     posture: jax.Array
     floor: jax.Array
     joint_range: jax.Array
+    support: jax.Array
 
 
 class Weights(NamedTuple):
@@ -93,9 +95,10 @@ class Weights(NamedTuple):
     penalty: Penalties | None = None
 
 
-def make_weights(alpha=0.75, beta=0.25, limits_w=(-2.0, 2.0), penalty: tuple[float, float, float] | None = None
+def make_weights(alpha=0.75, beta=0.25, limits_w=(-2.0, 2.0), penalty: tuple[float, ...] | None = None
                  ) -> Weights:
-    """``Weights`` as float32 arrays; ``penalty`` = (posture, floor, joint_range) weights for the feasible energy."""
+    """``Weights`` as float32 arrays; ``penalty`` = (posture, floor, joint_range, support) weights for the
+    feasible energy."""
     return Weights(alpha=jnp.float32(alpha), beta=jnp.float32(beta), limits_w=jnp.asarray(limits_w, jnp.float32),
                    penalty=None if penalty is None else Penalties(*(jnp.float32(x) for x in penalty)))
 
@@ -182,14 +185,15 @@ def make(task: Task, m: mujoco.MjModel | None = None) -> Problem:
         return w.alpha * error_equal(x, out) + w.beta * error_cm(com(out)[..., :2])
 
     def feasible(out, w: Weights):
-        """Eq. 3 + posture RMS + floor depth + joint-range excess, weighted by ``w.penalty``."""
+        """Eq. 3 + posture RMS + floor depth + joint-range excess + COM excursion, weighted by ``w.penalty``."""
         c, lowest = geometry(out)
         e_eq, e_cm = error_equal(x, out), error_cm(c[..., :2])
         p = w.penalty
         depth = jnp.mean(jnp.maximum(-jnp.min(lowest, axis=-1), 0.0), axis=-1)
         excess = jnp.mean(jnp.sum(kinematics.range_excess(out, low, high), axis=-1), axis=-1)
+        outside = jnp.mean(jnp.maximum(kinematics.excursion(c), 0.0), axis=-1)
         return (w.alpha * e_eq + w.beta * e_cm + p.posture * posture_rms(x, out) + p.floor * depth
-                + p.joint_range * excess)
+                + p.joint_range * excess + p.support * outside)
 
     e_of = paper if task.energy == "paper" else feasible
 

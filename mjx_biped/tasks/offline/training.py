@@ -52,6 +52,7 @@ class Result(NamedTuple):
     epochs_run: int  # epochs run by this call
     t0: float = math.nan  # the T0 run (chosen by --auto-T0 where set)
     swaps: tuple[int, int] = (0, 0)  # replica-exchange swaps (proposed, accepted) in this call
+    polishes: int = 0  # polish rounds run in this call
 
 
 def make_engine(config: RunConfig) -> tuple[sa.Runner, Callable[..., objective.Report]]:
@@ -173,8 +174,8 @@ def chunk_runner(runner: sa.Runner, settings: sa.Settings) -> Callable[[sa.Chain
 
 
 def chunk_rule(config: RunConfig) -> Callable[[int], int]:
-    """Chunks of ``chunk_epochs`` that also end at each swap round, so chunking cannot move one."""
-    rounds = (config.exchange_every,) if config.exchange_every else ()
+    """Chunks of ``chunk_epochs`` that also end at each swap and polish round, so chunking cannot move one."""
+    rounds = tuple(n for n in (config.exchange_every, config.polish_every) if n)
     return loop.aligned_chunks(config.chunk_epochs, config.epochs, *rounds)
 
 
@@ -192,6 +193,36 @@ def swap_rounds(config: RunConfig, settings: sa.Settings, counts: np.ndarray | N
         if counts is not None:
             counts[:] += (int(np.sum(attempted)), int(np.sum(accepted)))
         return state
+    return after_chunk
+
+
+def polish_rounds(config: RunConfig, counts: np.ndarray | None = None):
+    """A local polish (``sa.make_polish``) of every chain's best at each multiple of ``polish_every`` epochs,
+    or None without; ``counts`` (``[1]``) accumulates the polish rounds run."""
+    if not config.polish_every:
+        return None
+    polish = sa.make_polish(objective.make(config.task).energy, config.polish_steps, config.polish_lr)
+
+    def after_chunk(state: sa.ChainState, epoch: int, settings: sa.Settings) -> sa.ChainState:
+        if epoch % config.polish_every:
+            return state
+        if counts is not None:
+            counts[0] += 1
+        return polish(state, settings)
+    return after_chunk
+
+
+def between_chunks(config: RunConfig, settings: sa.Settings, swaps: np.ndarray | None = None,
+                   polishes: np.ndarray | None = None):
+    """``loop.run``'s ``after_chunk``: the replica-exchange round (``swap_rounds``), then the polish
+    (``polish_rounds``), each at its own multiples; None if neither is on."""
+    swap, polish = swap_rounds(config, settings, swaps), polish_rounds(config, polishes)
+    if swap is None and polish is None:
+        return None
+
+    def after_chunk(state: sa.ChainState, epoch: int) -> sa.ChainState:
+        state = state if swap is None else swap(state, epoch)
+        return state if polish is None else polish(state, epoch, settings)
     return after_chunk
 
 
@@ -250,7 +281,7 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
         rd.create(config, overwrite)
     first = _epoch_of(state)
     metrics, = rd.logs
-    swaps = np.zeros(2, np.int64)
+    swaps, polishes = np.zeros(2, np.int64), np.zeros(1, np.int64)
     t_start = time.perf_counter()
     with rd.checkpoints() as ckpt, loop.progress_bar(config.epochs, first, "anneal", "epoch", _postfix,
                                                      progress) as bar:
@@ -258,7 +289,7 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
             ckpt.save(0, state)
         done = loop.run(state, first, config.epochs, chunk_runner(runner, settings), chunk_rule(config),
                         sink=lambda epoch, info: metrics.append(metric_rows(info, epoch)),
-                        after_chunk=swap_rounds(config, settings, swaps),
+                        after_chunk=between_chunks(config, settings, swaps, polishes),
                         checkpoint=loop.Checkpointing(every=config.checkpoint_every, save=ckpt.save), progress=bar)
     seconds = time.perf_counter() - t_start
     state, info = done.state, done.outputs
@@ -270,7 +301,8 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
     plots.training_curves(rd / "metrics.csv", rd / "curves.png",
                           title=f"{config.chains} chains, {'greedy (T = 0)' if config.greedy else f'T0 = {t0:.4g}'}")
     return Result(run_dir=rd.path, config=config, state=state, report=report, last_info=last, seconds=seconds,
-                  epochs_run=config.epochs - first, t0=t0, swaps=tuple(map(int, swaps)))
+                  epochs_run=config.epochs - first, t0=t0, swaps=tuple(map(int, swaps)),
+                  polishes=int(polishes[0]))
 
 
 class Controllers(NamedTuple):
