@@ -141,10 +141,11 @@ class RunConfig(JsonConfig):
 
 
 # The CLI's default (``python -m mjx_biped.anneal``; ``--paper`` runs the RunConfig defaults, the paper's
-# settings): the configuration measured to converge (README "Offline training"; 64 chains on the 2-core
-# machine: T0 1e-4 and LimitsV ±0.2 alone, 60/64 with all 50 postures stable in 52 s; with a polish of
-# 100 Adam steps every 100 epochs, 63/64 all stable and 56/64 converged in 35 s; the paper's: 0/64).
-CONVERGING: dict = {"t0": 1e-4, "limits_v": (-0.2, 0.2), "epochs": 2000, "polish_every": 100}
+# settings): the configuration measured to converge (README "Offline training"; 64 chains, 2-core machine,
+# 2000 epochs): T0 1e-4 and LimitsV ±0.2, 60/64 chains with all 50 postures stable; + a polish of 100
+# Adam steps every 100 epochs, 63/64 and 56/64 converged; + LimitsW ±0.5, 64/64 converged (median epoch 11,
+# median best energy 0.0016), so 1000 epochs are plenty.  The paper's settings: 0/64 converged.
+CONVERGING: dict = {"t0": 1e-4, "limits_w": (-0.5, 0.5), "limits_v": (-0.2, 0.2), "polish_every": 100}
 
 
 def paper_differences(config: RunConfig) -> list[str]:
