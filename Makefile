@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
-## run: offline SA training, 64 chains, paper settings (about 30 s on 2 cores)
+## run: offline SA training, 64 chains, the converging default (config.CONVERGING; add --paper for the paper's settings)
 run: $(STAMP)
 	$(PY) -m mjx_biped.anneal --chains 64
 

@@ -1,11 +1,11 @@
 """Offline optimisers at equal wall time: best energy after 2, 10, 30 and 90 s, 64 chains, on both energies.
 
-Each method gets the same chains' initial parameters (the engine's init, seed
-0) and runs compiled calls until each mark; the compile is excluded (a first
+Each method starts from the engine's init (seed 0; the paper's row in its
+LimitsW ±2, every other row, Adam's included, in the default's ±0.5) and runs compiled calls until each mark; the compile is excluded (a first
 call is run and thrown away, then the method restarts from its initial
 state and the clock starts).  Rows: the paper's settings, the CLI's
-converging default (``config.CONVERGING``), that default with local
-polishing (``--polish-every``), greedy (T = 0), Adam at two learning rates,
+converging default (``config.CONVERGING``: local polishing included), that
+default without the polish, greedy (T = 0), Adam at two learning rates,
 and a plain NumPy single-chain SA (``benchmarks/offline.py``'s, one chain, the
 paper's energy only); evosax's ``SimulatedAnnealing`` where installed.  Per
 mark: median, interquartile range and best chain of the best energies; at the
@@ -42,7 +42,6 @@ START, END = "<!-- walltime-bench:start -->", "<!-- walltime-bench:end -->"
 CHAINS = 64
 CALL_EPOCHS = 20  # engine epochs per compiled call (2,000 proposals per chain)
 ADAM_CALL = 200  # Adam steps per compiled call
-POLISH = dict(polish_every=100, polish_steps=100, polish_lr=0.01)
 
 
 class Stepper(NamedTuple):
@@ -111,12 +110,12 @@ def race(stepper: Stepper, marks: tuple[float, ...]) -> dict[float, np.ndarray]:
 def methods(energy: str) -> list[Stepper]:
     paper = training.RunConfig(chains=CHAINS, energy=energy)
     default = training.RunConfig(**{**CONVERGING, "chains": CHAINS, "energy": energy})
-    out = [engine("SA, paper settings (T0 = 1000, LimitsV ±0.5)", paper),
-           engine("SA, converging default (" + ", ".join(f"{k} {v}" for k, v in CONVERGING.items()
-                                                         if k != "epochs") + ")", default),
-           engine("SA, converging default + polish (100 Adam steps every 100 epochs)",
-                  training.RunConfig(**{**default.__dict__, **POLISH})),
-           engine("greedy (T = 0)", training.RunConfig(**{**default.__dict__, "greedy": True})),
+    out = [engine("SA, paper settings (T0 = 1000, LimitsW ±2, LimitsV ±0.5)", paper),
+           engine("SA, converging default (" + ", ".join(f"{k} {v}" for k, v in CONVERGING.items()) + ")", default),
+           engine("SA, converging default without the polish",
+                  training.RunConfig(**{**default.__dict__, "polish_every": 0})),
+           engine("greedy (T = 0, converging default's init and polish)",
+                  training.RunConfig(**{**default.__dict__, "greedy": True})),
            adam("Adam, lr 0.01", default, 0.01), adam("Adam, lr 0.1", default, 0.1)]
     if energy == "paper":
         out.append(numpy_sa(default))
@@ -151,20 +150,19 @@ def targets(results, marks) -> list[str]:
     med = lambda rows, key: np.median(next(r for label, r, _ in rows if label.startswith(key))[last][0])
     low = lambda rows, key: np.min(next(r for label, r, _ in rows if label.startswith(key))[last][0])
     paper = results["paper"]
-    ours = min(med(paper, k) for k in ("SA, converging default", "SA, converging default +"))
-    ours_best = min(low(paper, k) for k in ("SA, converging default", "SA, converging default +"))
+    ours, ours_best = med(paper, "SA, converging default ("), low(paper, "SA, converging default (")
     adam_med = min(med(paper, "Adam, lr 0.01"), med(paper, "Adam, lr 0.1"))
     adam_best = min(low(paper, "Adam, lr 0.01"), low(paper, "Adam, lr 0.1"))
     ok = lambda c: "met" if c else "NOT met"
-    feas = next(f for label, _, f in results["feasible"] if label.startswith("SA, converging default +"))
-    n_feas = int(feas.split("/")[0]) if "/" in feas else 0
-    f_ours = med(results["feasible"], "SA, converging default +")
+    feas = next(f for label, _, f in results["feasible"] if label.startswith("SA, converging default ("))
+    n_feas = int(feas.split("/")[0])
+    f_ours = med(results["feasible"], "SA, converging default (")
     f_adam = min(med(results["feasible"], "Adam, lr 0.01"), med(results["feasible"], "Adam, lr 0.1"))
     return [
-        f"- paper's energy, {last:g} s: our best SA median {ours:.4f} ≤ 0.5 × Adam's best median {adam_med:.4f}: "
+        f"- paper's energy, {last:g} s: the converging default's median {ours:.4f} ≤ 0.5 × Adam's best median {adam_med:.4f}: "
         f"{ok(ours <= 0.5 * adam_med)}; our best chain {ours_best:.4f} ≤ Adam's {adam_best:.4f}: "
         f"{ok(ours_best <= adam_best)}; evosax: not installed, not measured.",
-        f"- feasible energy, {last:g} s: chains with every posture feasible (SA + polish) {feas} ≥ 90 %: "
+        f"- feasible energy, {last:g} s: chains with every posture feasible (converging default) {feas} ≥ 90 %: "
         f"{ok(n_feas >= 0.9 * CHAINS)}; median {f_ours:.4f} ≤ Adam's best median {f_adam:.4f}: {ok(f_ours <= f_adam)}.",
     ]
 
@@ -172,7 +170,8 @@ def targets(results, marks) -> list[str]:
 def render(results, marks, command: str, load: tuple[float, float]) -> str:
     head = " | ".join(f"{m:g} s: median [IQR] best" for m in marks)
     lines = [START, "## Offline optimisers at equal wall time", "",
-             f"Best energy of each of {CHAINS} chains (same initial parameters, seed 0) after each wall time, "
+             f"Best energy of each of {CHAINS} chains (seed 0; the engine's init in each row's LimitsW: ±2 for the "
+             "paper's row, ±0.5 for the others, Adam's and NumPy's included) after each wall time, "
              "compile excluded (a first compiled call is thrown away, then each method restarts); median "
              "[interquartile range] and the best chain; the last column: chains whose 50 output postures are all "
              "feasible at the last mark (COM inside, no geom > 5 mm under the floor, within the MJCF ranges).", ""]
