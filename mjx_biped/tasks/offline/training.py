@@ -36,7 +36,8 @@ MAX_PILOT_STEP = math.log(1000.0)  # the most one pilot may change log T0
 METRIC_FIELDS = ("epoch", "chain", "temperature", "energy", "best_energy", "accepted", "worse",
                  "worse_accepted")
 SUMMARY_FIELDS = ("chain", "best_energy", "error_equal", "error_cm", "stable_share", "max_excursion",
-                  "converged_epoch", "worse_acceptance", "last_worse_acceptance")
+                  "converged_epoch", "worse_acceptance", "last_worse_acceptance", "feasible_share", "min_clearance",
+                  "max_range_excess", "posture_rms")
 
 
 class Result(NamedTuple):
@@ -51,6 +52,7 @@ class Result(NamedTuple):
     epochs_run: int  # epochs run by this call
     t0: float = math.nan  # the T0 run (chosen by --auto-T0 where set)
     swaps: tuple[int, int] = (0, 0)  # replica-exchange swaps (proposed, accepted) in this call
+    polishes: int = 0  # polish rounds run in this call
 
 
 def make_engine(config: RunConfig) -> tuple[sa.Runner, Callable[..., objective.Report]]:
@@ -131,6 +133,11 @@ def make_exchange(config: RunConfig) -> Callable[..., tuple[sa.ChainState, jax.A
     return jax.jit(lambda st, se: exchange.exchange_round(st, se, config.ladder_rungs, config.exchange_every))
 
 
+def batch_report(report_fn: Callable[..., objective.Report]) -> Callable[..., objective.Report]:
+    """``report_fn`` compiled over settings × chains: ``(params [S, C, P], weights [S]) -> Report [S, C]``."""
+    return jax.jit(jax.vmap(jax.vmap(report_fn, (0, None)), (0, 0)))
+
+
 def abstract_state(config: RunConfig, runner: sa.Runner | None = None) -> sa.ChainState:
     """Shapes and dtypes of the engine state of ``config`` (the checkpoint restore target)."""
     runner = make_engine(config)[0] if runner is None else runner
@@ -167,8 +174,8 @@ def chunk_runner(runner: sa.Runner, settings: sa.Settings) -> Callable[[sa.Chain
 
 
 def chunk_rule(config: RunConfig) -> Callable[[int], int]:
-    """Chunks of ``chunk_epochs`` that also end at each swap round, so chunking cannot move one."""
-    rounds = (config.exchange_every,) if config.exchange_every else ()
+    """Chunks of ``chunk_epochs`` that also end at each swap and polish round, so chunking cannot move one."""
+    rounds = tuple(n for n in (config.exchange_every, config.polish_every) if n)
     return loop.aligned_chunks(config.chunk_epochs, config.epochs, *rounds)
 
 
@@ -186,6 +193,36 @@ def swap_rounds(config: RunConfig, settings: sa.Settings, counts: np.ndarray | N
         if counts is not None:
             counts[:] += (int(np.sum(attempted)), int(np.sum(accepted)))
         return state
+    return after_chunk
+
+
+def polish_rounds(config: RunConfig, counts: np.ndarray | None = None):
+    """A local polish (``sa.make_polish``) of every chain's best at each multiple of ``polish_every`` epochs,
+    or None without; ``counts`` (``[1]``) accumulates the polish rounds run."""
+    if not config.polish_every:
+        return None
+    polish = sa.make_polish(objective.make(config.task).energy, config.polish_steps, config.polish_lr)
+
+    def after_chunk(state: sa.ChainState, epoch: int, settings: sa.Settings) -> sa.ChainState:
+        if epoch % config.polish_every:
+            return state
+        if counts is not None:
+            counts[0] += 1
+        return polish(state, settings)
+    return after_chunk
+
+
+def between_chunks(config: RunConfig, settings: sa.Settings, swaps: np.ndarray | None = None,
+                   polishes: np.ndarray | None = None):
+    """``loop.run``'s ``after_chunk``: the replica-exchange round (``swap_rounds``), then the polish
+    (``polish_rounds``), each at its own multiples; None if neither is on."""
+    swap, polish = swap_rounds(config, settings, swaps), polish_rounds(config, polishes)
+    if swap is None and polish is None:
+        return None
+
+    def after_chunk(state: sa.ChainState, epoch: int) -> sa.ChainState:
+        state = state if swap is None else swap(state, epoch)
+        return state if polish is None else polish(state, epoch, settings)
     return after_chunk
 
 
@@ -209,7 +246,8 @@ def _write_summary(path: pathlib.Path, state: sa.ChainState, report: objective.R
     state = host_state(state)
     cols = [np.arange(state.epoch.shape[1]), report.energy, report.error_equal, report.error_cm,
             report.stable_share, report.max_excursion, state.converged_epoch[0],
-            sa.acceptance_rate(state.worse_accepted[0], state.worse[0]), sa.acceptance_rate(last.worse_accepted, last.worse)]
+            sa.acceptance_rate(state.worse_accepted[0], state.worse[0]), sa.acceptance_rate(last.worse_accepted, last.worse),
+            report.feasible_share, report.min_clearance, report.max_range_excess, report.posture_rms]
     rundir.write_csv(path, SUMMARY_FIELDS, ([f"{x:.7g}" if isinstance(x, np.floating) else int(x) for x in row]
                                             for row in zip(*(np.asarray(c) for c in cols))))
 
@@ -243,7 +281,7 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
         rd.create(config, overwrite)
     first = _epoch_of(state)
     metrics, = rd.logs
-    swaps = np.zeros(2, np.int64)
+    swaps, polishes = np.zeros(2, np.int64), np.zeros(1, np.int64)
     t_start = time.perf_counter()
     with rd.checkpoints() as ckpt, loop.progress_bar(config.epochs, first, "anneal", "epoch", _postfix,
                                                      progress) as bar:
@@ -251,12 +289,11 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
             ckpt.save(0, state)
         done = loop.run(state, first, config.epochs, chunk_runner(runner, settings), chunk_rule(config),
                         sink=lambda epoch, info: metrics.append(metric_rows(info, epoch)),
-                        after_chunk=swap_rounds(config, settings, swaps),
+                        after_chunk=between_chunks(config, settings, swaps, polishes),
                         checkpoint=loop.Checkpointing(every=config.checkpoint_every, save=ckpt.save), progress=bar)
     seconds = time.perf_counter() - t_start
     state, info = done.state, done.outputs
-    report = jax.tree.map(lambda x: np.asarray(x)[0],
-                          jax.jit(jax.vmap(jax.vmap(report_fn, (0, None)), (0, 0)))(state.best_params, settings.task))
+    report = jax.tree.map(lambda x: np.asarray(x)[0], batch_report(report_fn)(state.best_params, settings.task))
     last = (jax.tree.map(lambda x: x[-1, 0], info) if info is not None
             else sa.EpochInfo(**{f: np.zeros(config.chains) for f in sa.EpochInfo._fields}))
     _write_summary(rd / "summary.csv", state, report, last)
@@ -264,7 +301,8 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
     plots.training_curves(rd / "metrics.csv", rd / "curves.png",
                           title=f"{config.chains} chains, {'greedy (T = 0)' if config.greedy else f'T0 = {t0:.4g}'}")
     return Result(run_dir=rd.path, config=config, state=state, report=report, last_info=last, seconds=seconds,
-                  epochs_run=config.epochs - first, t0=t0, swaps=tuple(map(int, swaps)))
+                  epochs_run=config.epochs - first, t0=t0, swaps=tuple(map(int, swaps)),
+                  polishes=int(polishes[0]))
 
 
 class Controllers(NamedTuple):
@@ -276,6 +314,8 @@ class Controllers(NamedTuple):
       best_energy: ``[S, C]`` their energies.
       epoch: epochs the checkpoint had run.
       config: the run's configuration.
+      report: ``[S, C]`` what each controller achieves (``objective.Report``: the stable and the
+        feasible share of its output postures, floor clearance, joint-range excess, …).
     """
 
     mlp: MLP
@@ -283,6 +323,7 @@ class Controllers(NamedTuple):
     best_energy: jax.Array
     epoch: int
     config: RunConfig
+    report: objective.Report
 
     def __call__(self, x: jax.Array) -> jax.Array:
         """All controllers on ``x [..., 20]`` → ``[S, C, ..., 20]``."""
@@ -302,10 +343,12 @@ def load_controllers(run_dir: str | pathlib.Path, step: int | None = None) -> Co
     """
     run_dir = pathlib.Path(run_dir)
     config = load_config(run_dir)
+    runner, report_fn = make_engine(config)
     with Checkpoints(run_dir / "checkpoints", create=False) as ckpt:
-        state = ckpt.restore(abstract_state(config), step)
+        state = ckpt.restore(abstract_state(config, runner), step)
+    report = jax.tree.map(np.asarray, batch_report(report_fn)(state.best_params, config.settings().task))
     return Controllers(mlp=config.task.mlp, params=state.best_params, best_energy=state.best_energy,
-                       epoch=_epoch_of(state), config=config)
+                       epoch=_epoch_of(state), config=config, report=report)
 
 
 __all__ = ["RunConfig", "ConfigError", "CheckpointError", "Result", "train", "start", "load_config",
