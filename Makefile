@@ -34,12 +34,14 @@ $(EVOSAX_STAMP): $(STAMP)
 	$(PY) -m pip install --quiet -e '.[dev,evosax]'
 	touch $(EVOSAX_STAMP)
 
-## bench: side-by-side benchmarks (offline SA, online loop vs native MuJoCo, baselines with the optional evosax);
+## bench: side-by-side benchmarks (offline SA, online loop vs native MuJoCo, baselines with the optional evosax,
+## optimisers at equal wall time);
 ## writes their tables into BENCHMARKS.md
 bench: $(EVOSAX_STAMP)
 	$(PY) benchmarks/offline.py --write BENCHMARKS.md
 	$(PY) benchmarks/online.py --write BENCHMARKS.md
 	$(PY) benchmarks/baselines.py --write BENCHMARKS.md
+	$(PY) benchmarks/walltime.py --write BENCHMARKS.md
 
 ## viewer: open the model in MuJoCo's viewer (needs a display)
 viewer: $(STAMP)
