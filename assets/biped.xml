@@ -161,5 +161,24 @@
     <touch name="right_s3" site="right_s3"/>
     <touch name="right_s4" site="right_s4"/>
     <subtreecom name="com" body="hip"/>
+    <!-- Frames read by the online observer (mjx_biped/tasks/online/observe.py), the same from MJX and native
+         MuJoCo: axes are the columns of the frame's rotation matrix; xbody = the body's own frame. -->
+    <framexaxis name="root_x" objtype="xbody" objname="hip"/>
+    <frameyaxis name="root_y" objtype="xbody" objname="hip"/>
+    <framezaxis name="root_z" objtype="xbody" objname="hip"/>
+    <framepos name="root_pos" objtype="xbody" objname="hip"/>
+    <framepos name="left_sole_pos" objtype="site" objname="left_sole"/>
+    <framepos name="right_sole_pos" objtype="site" objname="right_sole"/>
+    <framexaxis name="left_sole_x" objtype="site" objname="left_sole"/>
+    <frameyaxis name="left_sole_y" objtype="site" objname="left_sole"/>
+    <framezaxis name="left_sole_z" objtype="site" objname="left_sole"/>
+    <framepos name="left_s1_pos" objtype="site" objname="left_s1"/>
+    <framepos name="left_s2_pos" objtype="site" objname="left_s2"/>
+    <framepos name="left_s3_pos" objtype="site" objname="left_s3"/>
+    <framepos name="left_s4_pos" objtype="site" objname="left_s4"/>
+    <framepos name="right_s1_pos" objtype="site" objname="right_s1"/>
+    <framepos name="right_s2_pos" objtype="site" objname="right_s2"/>
+    <framepos name="right_s3_pos" objtype="site" objname="right_s3"/>
+    <framepos name="right_s4_pos" objtype="site" objname="right_s4"/>
   </sensor>
 </mujoco>

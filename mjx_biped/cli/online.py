@@ -1,4 +1,4 @@
-"""Online balance training in MJX physics (Algorithms 3-5) from the shell.
+"""Online balance training in physics (Algorithms 3-5) from the shell.
 
     python -m mjx_biped.online --motion frontal --chains 8
     python -m mjx_biped.online --run-dir runs/o --resume --max-cycles 60000
@@ -18,6 +18,7 @@ from mjx_biped.engine import devices
 from mjx_biped.runs import rundir
 from mjx_biped.runs.checkpoint import CheckpointError
 from mjx_biped.runs.rundir import ConfigError
+from mjx_biped.tasks.online.physics import resolve
 from mjx_biped.tasks.online.training import DT, OnlineConfig, format_table, load_config, run
 
 TITLES = {"run": "run", "controller": "controller (Algorithms 3-5)", "sa": "annealing"}
@@ -26,7 +27,7 @@ TITLES = {"run": "run", "controller": "controller (Algorithms 3-5)", "sa": "anne
 def parser() -> argparse.ArgumentParser:
     p = Parser(
         prog="python -m mjx_biped.online",
-        description="Online balance training in MJX physics (Algorithms 3-5): eight joint networks (44 inputs) "
+        description="Online balance training in physics (Algorithms 3-5): eight joint networks (44 inputs) "
                     "are annealed while the robot follows a leg raise; the support ankle follows the sensor "
                     "rule; set-points move by at most delta_c per 4 ms cycle. Clean, tilted and loaded robots "
                     "run side by side in one compiled program, and the closing table gives completed / fell "
@@ -42,6 +43,8 @@ def parser() -> argparse.ArgumentParser:
 
 
 def _config(ns: argparse.Namespace) -> tuple[OnlineConfig, pathlib.Path]:
+    if ns.physics is not None:
+        ns.physics = resolve(ns.physics)  # so that a resume compares the backends themselves
     return rundir.config_from_args(ns, OnlineConfig, load_config, "online")
 
 
@@ -50,6 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     devices.use_cpu_cores()
     try:
         config, run_dir = _config(ns)
+        config.validate()
+        print(f"physics: {config.resolved().physics}", flush=True)
         result = run(config, run_dir, resume=ns.resume, overwrite=ns.overwrite, progress=not ns.no_progress)
     except (ConfigError, CheckpointError) as err:
         print(f"python -m mjx_biped.online: error: {err}", file=sys.stderr)

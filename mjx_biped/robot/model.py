@@ -50,6 +50,13 @@ FEET = ("left", "right")
 CORNERS = ("s1", "s2", "s3", "s4")
 FOOT_SENSOR_NAMES: tuple[str, ...] = tuple(f"{f}_{c}" for f in FEET for c in CORNERS)
 COM_SENSOR = "com"
+# Frame sensors of the observer (axes: the columns of the frame's rotation matrix).
+AXES = ("x", "y", "z")
+ROOT_AXIS_SENSORS = tuple(f"root_{a}" for a in AXES)
+ROOT_POS_SENSOR = "root_pos"
+SOLE_POS_SENSORS = tuple(f"{f}_sole_pos" for f in FEET)
+SOLE_AXIS_SENSORS = tuple(f"left_sole_{a}" for a in AXES)  # the support (left) sole's frame
+CORNER_POS_SENSORS = tuple(f"{n}_pos" for n in FOOT_SENSOR_NAMES)
 
 # Stability criterion of the paper: |x|, |y| <= 0.085 m in the support-sole frame
 # (half the side of the 17 cm square foot).
@@ -78,6 +85,11 @@ class Biped:
       sole_site: [2] site ids at the centre of each sole.
       foot_sensor_adr: [8] sensordata addresses of ``FOOT_SENSOR_NAMES``.
       com_sensor_adr: sensordata address of the root subtree-COM sensor (3 values).
+      root_axes_adr: [3, 3] sensordata of the root frame's axes (row i: column i of its rotation matrix).
+      root_pos_adr: [3] sensordata of the root frame's origin.
+      sole_pos_adr: [2, 3] sensordata of the left and right sole centres.
+      sole_axes_adr: [3, 3] sensordata of the left sole frame's axes.
+      corner_pos_adr: [8, 3] sensordata of the positions of the sites of ``FOOT_SENSOR_NAMES``.
       total_mass: kg.
     """
 
@@ -93,6 +105,11 @@ class Biped:
     sole_site: np.ndarray
     foot_sensor_adr: np.ndarray
     com_sensor_adr: int
+    root_axes_adr: np.ndarray
+    root_pos_adr: np.ndarray
+    sole_pos_adr: np.ndarray
+    sole_axes_adr: np.ndarray
+    corner_pos_adr: np.ndarray
     total_mass: float
 
 
@@ -102,6 +119,14 @@ def _ids(m: mujoco.MjModel, obj: mujoco.mjtObj, names) -> np.ndarray:
     if missing:
         raise ValueError(f"model has no {obj.name} named {missing}")
     return ids
+
+
+def _sensor_adr(m: mujoco.MjModel, names, dim: int = 3) -> np.ndarray:
+    """``[len(names), dim]`` sensordata addresses of the named sensors of ``dim`` values each."""
+    ids = _ids(m, mujoco.mjtObj.mjOBJ_SENSOR, names)
+    if np.any(m.sensor_dim[ids] != dim):
+        raise ValueError(f"sensors {names} must have {dim} values each")
+    return (m.sensor_adr[ids][:, None] + np.arange(dim)).astype(np.int32)
 
 
 def index(m: mujoco.MjModel) -> Biped:
@@ -126,6 +151,11 @@ def index(m: mujoco.MjModel) -> Biped:
         sole_site=_ids(m, mujoco.mjtObj.mjOBJ_SITE, tuple(f"{f}_sole" for f in FEET)),
         foot_sensor_adr=m.sensor_adr[sensor_ids].astype(np.int32),
         com_sensor_adr=int(m.sensor_adr[com_sensor]),
+        root_axes_adr=_sensor_adr(m, ROOT_AXIS_SENSORS),
+        root_pos_adr=_sensor_adr(m, (ROOT_POS_SENSOR,))[0],
+        sole_pos_adr=_sensor_adr(m, SOLE_POS_SENSORS),
+        sole_axes_adr=_sensor_adr(m, SOLE_AXIS_SENSORS),
+        corner_pos_adr=_sensor_adr(m, CORNER_POS_SENSORS),
         total_mass=float(m.body_subtreemass[0]),
     )
 

@@ -16,7 +16,7 @@ from mjx_biped.robot import motion, perturbation
 from mjx_biped.runs.fields import ConfigError, check, like, param
 from mjx_biped.runs.rundir import JsonConfig
 from mjx_biped.tasks.offline.config import RunConfig, sa_settings
-from mjx_biped.tasks.online import task
+from mjx_biped.tasks.online import physics, task
 
 DT = 0.004  # s per control cycle: one physics step of assets/biped.xml
 DELTA_C = motion.DELTA_C  # Δc of the paper, rad per cycle
@@ -40,6 +40,10 @@ class OnlineConfig(JsonConfig):
                               help="kg of the 0.1 m sphere on the right forearm of the loaded group; "
                                    "0 = no loaded group")
     seed: int = like(RunConfig, "seed", 0)
+    physics: str = param("auto", choices=physics.BACKENDS,
+                         help="physics backend: native MuJoCo (C, called from the compiled loop), mjx, or auto "
+                              "(native where JAX runs on the CPU, mjx on an accelerator); config.json keeps "
+                              "the one chosen")
     delta_c: float = param(DELTA_C, symbol="Δc", group="controller", low=0.0, low_open=True,
                            help=f"most a set-point moves per cycle in rad (paper: {DELTA_C:g} = "
                                 f"{DELTA_C / DT:g} rad/s)")
@@ -82,7 +86,12 @@ class OnlineConfig(JsonConfig):
 
     @property
     def controller(self) -> task.Controller:
-        return task.Controller(hidden=tuple(self.hidden), k=self.k, record_every=self.record_every)
+        return task.Controller(physics=physics.resolve(self.physics), hidden=tuple(self.hidden), k=self.k,
+                               record_every=self.record_every)
+
+    def resolved(self) -> OnlineConfig:
+        """This config with ``physics`` resolved (``auto`` → the backend it runs on here)."""
+        return dataclasses.replace(self, physics=physics.resolve(self.physics))
 
     def groups(self) -> list[tuple[str, float, float]]:
         """``(name, tilt_deg, added_mass)`` of each perturbation group."""

@@ -1,4 +1,4 @@
-"""The online environment (Algorithms 3-5 in MJX): ``init`` / ``step`` over a robot's state, as in Playground.
+"""The online environment (Algorithms 3-5 in physics): ``init`` / ``step`` over a robot's state, as in Playground.
 
 One control cycle of one robot (``Env.step``; the batch is ``vmap``-ped):
 
@@ -10,8 +10,8 @@ One control cycle of one robot (``Env.step``; the batch is ``vmap``-ped):
    support only); every set-point ramps toward its goal by at most Δc
    (``task.ramp``); the target advances to the next posture (never past the
    last) once learned and reached: the paper's staircase, each step ramped;
-4. one physics step (``mjx.step``, position actuators at the set-points), and
-   the verdict (``task.verdict``).
+4. one physics step (``physics.py``: MJX or native MuJoCo, position actuators
+   at the set-points), and the verdict (``task.verdict``).
 
 A robot that is no longer running is frozen: its state never changes again, and
 nothing of it reaches the other robots of the batch.  ``make`` batches the
@@ -22,18 +22,16 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import mujoco
-from mujoco import mjx
 
 from mjx_biped.engine import runner, sa
 from mjx_biped.engine.keys import NET_INIT_TAG
 from mjx_biped.robot import kinematics, model
-from mjx_biped.robot.perturbation import Overrides
-from mjx_biped.tasks.online import task
+from mjx_biped.tasks.online import physics, task
 from mjx_biped.tasks.online.observe import N_INPUTS, Observation, Observer
 from mjx_biped.tasks.online.task import Buffer, Controller, Settings, Verdict
 
@@ -41,7 +39,7 @@ from mjx_biped.tasks.online.task import Buffer, Controller, Settings, Verdict
 class Robot(NamedTuple):
     """State of one robot: physics, networks, set-points, verdict."""
 
-    data: mjx.Data
+    data: Any  # the backend's physics state: mjx.Data or physics.NativeData
     chain: sa.ChainState  # the eight networks' parameters, as one SA chain
     command: jax.Array  # [16] joint set-points (actuator targets)
     balance: jax.Array  # [2] Algorithm 5 offsets of the support foot's ankles (pitch, roll)
@@ -82,34 +80,42 @@ class Env:
 
     Attributes:
       controller: the static configuration.
-      mx: the nominal MJX model (``overrides`` perturbs it per robot).
-      overrides: floor tilt and added mass, applied per robot.
+      physics: the backend (``controller.physics``), perturbed per robot.
       observer: reads an ``Observation``.
       com: kinematic COM, left foot support (``kinematics.make_com``).
       lean: ``[2, 2]`` ``task.lean_directions``.
       energy: ``task.energy`` of these networks and this ``com``: ``energy(params, task)``.
       kernel: the SA kernel over ``energy``.
       root_z0: the root's starting height (m).
+      nu: the number of actuators.
     """
 
     controller: Controller
-    mx: mjx.Model
-    overrides: Overrides
+    physics: physics.Physics
     observer: Observer
     com: task.Com
     lean: jax.Array
     energy: sa.Energy
     kernel: sa.Kernel
     root_z0: float
+    nu: int
 
     @classmethod
     def of(cls, controller: Controller, m: mujoco.MjModel) -> Env:
         com = kinematics.make_com(m, "left")
         energy = functools.partial(task.energy, controller.mlp, com)
-        return cls(controller=controller, mx=mjx.put_model(m, impl="jax"), overrides=Overrides.of(m),
+        return cls(controller=controller, physics=physics.make(controller.physics, m),
                    observer=Observer.of(m), com=com, lean=jnp.asarray(task.lean_directions(m)), energy=energy,
                    kernel=sa.make_kernel(sa.Config(n_params=controller.n_params, k=controller.k), energy),
-                   root_z0=float(m.qpos0[2]))
+                   root_z0=float(m.qpos0[2]), nu=m.nu)
+
+    def observe(self, data, settings: Settings) -> Observation:
+        """The ``Observation`` of the physics state ``data`` of a robot with these ``settings``."""
+        return self.observer(self.physics.gravity(settings.perturbation), *self.physics.sensed(data))
+
+    def ctrl(self, command: jax.Array) -> jax.Array:
+        """The actuators' controls ``[nu]``: the set-points ``command [16]`` on their actuators."""
+        return jnp.zeros(self.nu, jnp.float32).at[self.observer.biped.actuator_ids].set(command)
 
     def outputs(self, params: jax.Array, x: jax.Array) -> jax.Array:
         return task.outputs(self.controller.mlp, params, x)
@@ -122,8 +128,7 @@ class Env:
 
     def init(self, key: jax.Array, settings: Settings) -> Robot:
         """A robot at rest at the model's initial pose, its networks drawn from LimitsW."""
-        mxr = self.overrides.apply(self.mx, settings.perturbation)
-        d = mjx.forward(mxr, mjx.make_data(mxr))
+        d = self.physics.init(settings.perturbation)
         c = self.controller
         command = jnp.zeros(len(model.JOINT_NAMES), jnp.float32)
         zero = jnp.int32(0)
@@ -135,7 +140,7 @@ class Env:
             worst_excursion=jnp.float32(-model.SUPPORT_HALF_SIZE),
             buffer=Buffer(x=jnp.zeros((c.buffer_size, N_INPUTS), jnp.float32),
                           y=jnp.zeros((c.buffer_size, len(task.NET_JOINTS)), jnp.float32), count=zero))
-        obs = self.observer(mxr, d)
+        obs = self.observe(d, settings)
         t = self.task_for(robot, obs, self.observer.single_support(obs, c.min_support_load), settings)
         keys = jax.random.split(jax.random.fold_in(key, NET_INIT_TAG), len(task.NET_JOINTS))
         params0 = jax.vmap(lambda k: c.mlp.init(k, settings.sa.task.limits_w))(keys).reshape(-1)
@@ -144,8 +149,7 @@ class Env:
     def step(self, robot: Robot, settings: Settings) -> Robot:
         """One control cycle (the module docstring's 1-4)."""
         c = self.controller
-        mxr = self.overrides.apply(self.mx, settings.perturbation)
-        obs = self.observer(mxr, robot.data)
+        obs = self.observe(robot.data, settings)
         single = self.observer.single_support(obs, c.min_support_load)
         right_loaded = ~single
         fall = task.support(obs, right_loaded, robot.outside, robot.unsupported, c, self.observer.weight,
@@ -170,14 +174,12 @@ class Env:
         reached = learned & task.reached(goal, command)
         advance = reached & (robot.target < settings.motion.shape[0] - 1)
         # Physics.
-        b = self.observer.biped
-        d = mjx.step(mxr, robot.data.replace(ctrl=robot.data.ctrl.at[b.actuator_ids].set(command)))
-        finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
+        d, finite = self.physics.step(robot.data, self.ctrl(command), settings.perturbation)
         settled = jnp.where(reached & ~advance, robot.settled + 1, 0)  # at the last target
         status = task.verdict(finite, fall.fell, settled, c.settle)
         cycle = robot.cycle + 1
         new = Robot(
-            data=jax.tree.map(lambda a, b_: jnp.where(finite, a, b_), d, robot.data),
+            data=d,
             chain=chain, command=command, balance=balance, accepted=accepted,
             target=robot.target + advance.astype(jnp.int32), learned=learned & ~advance,
             error=jnp.where(learned_now, chain.energy, robot.error), cycle=cycle, status=status,
@@ -190,11 +192,11 @@ class Env:
 
     def record(self, robot: Robot, settings: Settings) -> Record:
         """The trajectory sample of ``robot``."""
-        obs = self.observer(self.overrides.apply(self.mx, settings.perturbation), robot.data)
+        obs = self.observe(robot.data, settings)
         return Record(cycle=robot.cycle, com=obs.com, cop=obs.cop, loads=obs.loads / self.observer.weight,
                       output=robot.accepted, target=settings.motion[robot.target][task.NET_SLOT],
-                      joints=obs.joints, root=robot.data.qpos[:7], command=robot.command, error=robot.error,
-                      status=robot.status, target_index=robot.target)
+                      joints=obs.joints, root=self.physics.sensed(robot.data)[1][:7], command=robot.command,
+                      error=robot.error, status=robot.status, target_index=robot.target)
 
 
 class Online(NamedTuple):
@@ -212,8 +214,9 @@ class Online(NamedTuple):
 def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
     """Builds (once per controller) the online loop over robots; the motion comes with the ``Settings``.
 
-    The robots (and their settings) are sharded over the local devices, a
-    device running them in blocks of ``controller.robot_block``.
+    The robots (and their settings) are sharded over the local devices; with
+    MJX a device runs them in blocks of ``controller.robot_block``, natively a
+    device's whole share is one host call per cycle (``physics.py``).
     """
     env = Env.of(controller, model.load() if m is None else m)
     batched_step, batched_record = jax.vmap(env.step), jax.vmap(env.record)
@@ -228,7 +231,8 @@ def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
 
         return jax.lax.scan(outer, robots, None, length=n_cycles // controller.record_every)
 
-    batch = runner.make_batch(run_block, axis=0, inputs_axis=0, block=controller.robot_block, check_vma=False)
+    block = controller.robot_block if env.physics.name == "mjx" else None
+    batch = runner.make_batch(run_block, axis=0, inputs_axis=0, block=block, check_vma=False)
 
     def run(robots: Robot, settings: Settings, n_cycles: int):
         if n_cycles % controller.record_every:

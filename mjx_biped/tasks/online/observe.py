@@ -1,4 +1,9 @@
-"""What the online controller reads of the biped in MJX (Algorithm 3's inputs).
+"""What the online controller reads of the biped (Algorithm 3's inputs), from its MJCF sensors.
+
+Everything comes from ``sensordata`` (touch, subtree COM, frame positions and
+axes: ``assets/biped.xml``) and the joint positions, which MJX's
+``mjx.Data`` and native MuJoCo give alike, so one ``Observer`` serves both
+physics backends (``physics.py``).
 
 The 8 foot sensors, the 16 joint positions, the torso roll and pitch, the COM
 relative to the left sole in the ground plane (projected along gravity onto the
@@ -16,8 +21,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import mujoco
-import numpy as np
-from mujoco import mjx
 
 from mjx_biped.robot import model
 
@@ -41,43 +44,41 @@ class Observation(NamedTuple):
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Observer:
-    """Reads an ``Observation`` from ``mjx.Data``; names resolved once from the MjModel.
+    """Reads an ``Observation`` from sensordata and qpos; names resolved once from the MjModel.
 
     Attributes:
       biped: the model's name → id maps.
-      sensor_site: ``[8]`` site ids of ``model.FOOT_SENSOR_NAMES``.
       weight: the nominal robot's weight (N), the unit of the sensor inputs and loads.
     """
 
     biped: model.Biped
-    sensor_site: np.ndarray
     weight: float
 
     @classmethod
     def of(cls, m: mujoco.MjModel) -> Observer:
         b = model.index(m)
-        sensor_site = m.sensor_objid[[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, n)
-                                      for n in model.FOOT_SENSOR_NAMES]]
-        return cls(biped=b, sensor_site=sensor_site, weight=b.total_mass * float(-m.opt.gravity[2]))
+        return cls(biped=b, weight=b.total_mass * float(-m.opt.gravity[2]))
 
-    def __call__(self, mx: mjx.Model, d: mjx.Data) -> Observation:
-        """The observation of ``d``; ``mx`` gives gravity (tilted floors tilt it)."""
+    def __call__(self, gravity: jax.Array, sensordata: jax.Array, qpos: jax.Array) -> Observation:
+        """The observation of one robot's ``sensordata`` and ``qpos``; ``gravity [3]`` (tilted floors tilt it).
+
+        Positions and frames are those of the step that computed the sensors (MJX
+        and MuJoCo compute them before integrating), the joints those of ``qpos``.
+        """
         b = self.biped
-        left_sole, right_sole = (int(s) for s in b.sole_site)
-        rot = d.xmat[b.root_body]
-        torso = jnp.stack([jnp.arctan2(rot[2, 1], rot[2, 2]),
-                           jnp.arctan2(-rot[2, 0], jnp.sqrt(rot[2, 1] ** 2 + rot[2, 2] ** 2))])
-        p0, r0 = d.site_xpos[left_sole], d.site_xmat[left_sole]
-        g = mx.opt.gravity
-        v = d.subtree_com[b.root_body] - p0
+        s = sensordata
+        axes = s[b.root_axes_adr]  # [3, 3]: row i = column i of the root's rotation matrix
+        torso = jnp.stack([jnp.arctan2(axes[1, 2], axes[2, 2]),
+                           jnp.arctan2(-axes[0, 2], jnp.sqrt(axes[1, 2] ** 2 + axes[2, 2] ** 2))])
+        p0, r0 = s[b.sole_pos_adr[0]], s[b.sole_axes_adr].T  # the left sole's frame
+        v = s[b.com_sensor_adr:b.com_sensor_adr + 3] - p0
         normal = r0[:, 2]
-        ground = v - g * jnp.dot(v, normal) / jnp.dot(g, normal)  # along gravity onto the sole's plane
-        sensors = d.sensordata[b.foot_sensor_adr]
-        cop = jnp.sum(sensors[:, None] * d.site_xpos[self.sensor_site], 0) / jnp.maximum(jnp.sum(sensors), 1e-9)
+        ground = v - gravity * jnp.dot(v, normal) / jnp.dot(gravity, normal)  # along gravity onto the sole's plane
+        sensors = s[b.foot_sensor_adr]
+        cop = jnp.sum(sensors[:, None] * s[b.corner_pos_adr], 0) / jnp.maximum(jnp.sum(sensors), 1e-9)
         local = lambda p: (r0.T @ (p - p0))[:2]
-        return Observation(sensors=sensors, joints=d.qpos[b.qpos_adr], torso=torso, com=(r0.T @ ground)[:2],
-                           cop=local(cop), right_sole=local(d.site_xpos[right_sole]),
-                           root_height=d.xpos[b.root_body, 2])
+        return Observation(sensors=sensors, joints=qpos[b.qpos_adr], torso=torso, com=(r0.T @ ground)[:2],
+                           cop=local(cop), right_sole=local(s[b.sole_pos_adr[1]]), root_height=s[b.root_pos_adr[2]])
 
     def inputs(self, obs: Observation, target: jax.Array) -> jax.Array:
         """The ``[44]`` network inputs for the target posture ``target [20]``."""

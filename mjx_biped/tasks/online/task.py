@@ -70,6 +70,7 @@ class Controller:
     """Static configuration of the online loop (shapes, loop bounds, verdict thresholds).
 
     Attributes:
+      physics: the physics backend, ``mjx`` or ``native`` (``physics.py``).
       hidden: hidden widths of each joint network (44 → hidden → 1).
       k: K, proposals per SA epoch.
       record_every: cycles between two trajectory samples.
@@ -82,6 +83,7 @@ class Controller:
       settle: cycles a robot stands at the final posture before it has completed.
     """
 
+    physics: str = "mjx"
     hidden: tuple[int, ...] = (20,)
     k: int = 100
     record_every: int = 25

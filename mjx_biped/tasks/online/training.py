@@ -16,6 +16,7 @@ changing nothing on disk.
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 import time
 from typing import Callable, NamedTuple
@@ -27,6 +28,7 @@ import numpy as np
 from mjx_biped.engine import sa
 from mjx_biped.engine.keys import chain_keys
 from mjx_biped.runs import loop, rundir
+from mjx_biped.runs.fields import ConfigError
 from mjx_biped.tasks.online import env, task
 from mjx_biped.tasks.online.config import DT, OnlineConfig
 from mjx_biped.viz import plots
@@ -58,8 +60,12 @@ def _on_disk(robots, cycle) -> dict:
 
 
 def load_config(run_dir: pathlib.Path) -> OnlineConfig:
-    """The ``OnlineConfig`` a run directory was made with."""
-    return rundir.load_config(run_dir, OnlineConfig)
+    """The ``OnlineConfig`` a run directory was made with (one whose config.json predates
+    ``physics`` was run in MJX, the only backend then)."""
+    config = rundir.load_config(run_dir, OnlineConfig)
+    if config.physics == "auto":
+        config = dataclasses.replace(config, physics="mjx")
+    return config
 
 
 def restore(run_dir: pathlib.Path, config: OnlineConfig, online: env.Online,
@@ -89,10 +95,18 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
     """Runs (or resumes) online training into ``run_dir``; see the module docstring for its files.
 
     ``params`` (``[P]``, fresh runs only) replaces every robot's initial networks,
-    e.g. retrained ones driven with ``max_epochs = 0``.
+    e.g. retrained ones driven with ``max_epochs = 0``.  ``config.physics`` is
+    resolved (``auto`` → native or mjx) before it is stored; a run resumes
+    only with the backend it was made with (a ``ConfigError`` otherwise).
     """
     config.validate()
+    config = config.resolved()
     rd = run_directory(run_dir)
+    if resume:
+        made = load_config(rd.path).physics
+        if made != config.physics:
+            raise ConfigError(f"{rd.path} was made with --physics {made}; it cannot resume with {config.physics} "
+                              f"(the physics state differs)")
     online = env.make(config.controller)
     settings = config.settings()
     if resume:

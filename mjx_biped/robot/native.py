@@ -1,0 +1,94 @@
+"""Native MuJoCo (C) stepping of a batch of robots, one control cycle per call, with no hidden state.
+
+A robot's physics is the pair MuJoCo itself uses to restart a simulation:
+the full-physics state vector (``mj_getState`` with ``mjSTATE_FULLPHYSICS``:
+time, qpos, qvel; this model has no activations, mocap bodies or plugins) and
+the solver's warm start (``qacc_warmstart``).  ``Stepper.step`` advances every
+robot of a batch by one ``mj_step`` through ``mujoco.rollout.Rollout`` (a
+persistent thread pool), each robot with the ``MjModel`` of its perturbation
+(``perturbation.native``: rotated gravity, the sphere as a geom), and returns
+the new pair and the sensordata.  The warm start after a step is the step's
+``qacc``, recovered exactly from the Euler update ``qvel' = qvel + h·qacc``
+(eulerdamp off: ``assets/biped.xml``), since ``rollout`` returns the state only.
+Everything a step needs is in its arguments, so the caller may keep the pair in
+a checkpoint and resume bit for bit.
+"""
+
+from __future__ import annotations
+
+import queue
+
+import mujoco
+import numpy as np
+from mujoco import rollout
+
+from mjx_biped.robot import perturbation
+
+FULLPHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS
+
+
+class Stepper:
+    """One control cycle of a batch of robots in native MuJoCo.
+
+    Args:
+      m: the nominal model (Euler, eulerdamp off; no activations).
+      threads: threads of each ``Rollout`` pool.
+
+    Calls may come from several threads at once (one per XLA device): each
+    takes its own pool from a queue, made on first need.
+    """
+
+    def __init__(self, m: mujoco.MjModel, threads: int = 1):
+        if m.opt.integrator != mujoco.mjtIntegrator.mjINT_EULER or not (
+                m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP) or m.na:
+            raise ValueError("native stepping needs Euler with eulerdamp off and no activations")
+        self.m = m
+        self.threads = threads
+        self.nstate = mujoco.mj_stateSize(m, FULLPHYSICS)
+        self.qvel = slice(1 + m.nq, 1 + m.nq + m.nv)  # qvel in the state vector (time, qpos, qvel)
+        self._models: dict[tuple[float, float], mujoco.MjModel] = {}
+        self._pools: queue.SimpleQueue = queue.SimpleQueue()
+
+    def model(self, tilt: float, added_mass: float) -> mujoco.MjModel:
+        """The model of one perturbation (``tilt`` in rad, ``added_mass`` in kg), built once."""
+        key = (float(tilt), float(added_mass))
+        if key not in self._models:
+            self._models[key] = perturbation.native(self.m, float(np.rad2deg(key[0])), key[1])
+        return self._models[key]
+
+    def models(self, tilt: np.ndarray, added_mass: np.ndarray) -> list[mujoco.MjModel]:
+        return [self.model(t, a) for t, a in zip(tilt.ravel().tolist(), added_mass.ravel().tolist())]
+
+    def initial(self, tilt: np.ndarray, added_mass: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(state [R, nstate], warmstart [R, nv], sensordata [R, nsensordata])`` at rest at ``qpos0``."""
+        out = []
+        for m in self.models(tilt, added_mass):
+            d = mujoco.MjData(m)
+            mujoco.mj_forward(m, d)
+            state = np.empty(self.nstate)
+            mujoco.mj_getState(m, d, state, FULLPHYSICS)
+            out.append((state, np.zeros(m.nv), d.sensordata.copy()))
+        return tuple(np.stack(x) for x in zip(*out))
+
+    def step(self, tilt: np.ndarray, added_mass: np.ndarray, state: np.ndarray, warmstart: np.ndarray,
+             ctrl: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One ``mj_step`` of every robot: ``(state, warmstart, sensordata)`` after it.
+
+        Args:
+          tilt, added_mass: ``[R]`` each robot's perturbation.
+          state: ``[R, nstate]`` float64 full-physics states.
+          warmstart: ``[R, nv]`` float64 warm starts.
+          ctrl: ``[R, nu]`` the actuators' controls.
+        """
+        models = self.models(tilt, added_mass)
+        try:
+            pool, datas = self._pools.get_nowait()
+        except queue.Empty:
+            pool, datas = rollout.Rollout(nthread=self.threads), [mujoco.MjData(self.m) for _ in range(self.threads)]
+        try:
+            new, sensordata = pool.rollout(models, datas, state, ctrl[:, None, :], nstep=1,
+                                           initial_warmstart=warmstart)
+        finally:
+            self._pools.put((pool, datas))
+        new = new[:, 0]
+        return new, (new[:, self.qvel] - state[:, self.qvel]) / self.m.opt.timestep, sensordata[:, 0]

@@ -1,0 +1,157 @@
+"""The online loop's physics backends: MJX (traced JAX) or native MuJoCo (C, called from the compiled loop).
+
+Both give one robot's physics as ``init(p) -> data``, ``step(data, ctrl, p) ->
+(data, finite)`` and ``sensed(data) -> (sensordata, qpos)`` (``observe.Observer``
+reads both the same way), for a ``Perturbation`` ``p``; the environment
+``vmap``s them over the robots.
+
+- ``mjx``: ``data`` is an ``mjx.Data``, stepped by ``mjx.step`` on the
+  perturbed model (``perturbation.Overrides``); the accelerator path.
+- ``native``: ``data`` is a ``NativeData``: MuJoCo's float64 full-physics state
+  and warm start, kept bit for bit as ``uint32`` pairs (JAX runs in float32),
+  with the float32 sensordata and qpos of the last step.  ``step`` is a
+  ``jax.pure_callback`` with ``vmap_method="broadcast_all"``, so the ``vmap``ped
+  step makes one host call per control cycle with the whole batch ``[R, ...]``,
+  which ``native.Stepper`` steps in MuJoCo's thread pool (``mujoco.rollout``).
+  The loop stays one ``lax.scan`` over cycles, and nothing lives on the host
+  between calls but the compiled models, so checkpoints and ``--resume`` are exact.
+
+``resolve("auto")`` picks native where JAX runs on the CPU (MuJoCo's C engine
+steps this robot ~3.7x faster than MJX there) and MJX on an accelerator.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from mjx_biped.robot import model, native
+from mjx_biped.robot.perturbation import Overrides, Perturbation, gravity
+
+BACKENDS = ("auto", "native", "mjx")
+
+
+def resolve(name: str) -> str:
+    """The backend ``name`` stands for: ``auto`` is native where JAX's default backend is the CPU, else mjx."""
+    if name == "auto":
+        return "native" if jax.default_backend() == "cpu" else "mjx"
+    return name
+
+
+class Physics(NamedTuple):
+    """One robot's physics (vmap each function over the robots).
+
+    Attributes:
+      name: ``mjx`` or ``native``.
+      init: ``init(p) -> data`` at rest at the model's initial pose, sensors computed.
+      step: ``step(data, ctrl [nu], p) -> (data, finite)``: one physics step;
+        a step that goes non-finite leaves ``data`` as it was.
+      sensed: ``sensed(data) -> (sensordata [nsensordata], qpos [nq])``.
+      gravity: ``gravity(p) -> [3]`` gravity in the floor's frame.
+    """
+
+    name: str
+    init: Callable[[Perturbation], Any]
+    step: Callable[[Any, jax.Array, Perturbation], tuple[Any, jax.Array]]
+    sensed: Callable[[Any], tuple[jax.Array, jax.Array]]
+    gravity: Callable[[Perturbation], jax.Array]
+
+
+def _keep_finite(new, old, finite: jax.Array):
+    return jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
+
+
+def make_mjx(m: mujoco.MjModel) -> Physics:
+    """MJX (``impl="jax"``) on the model with each robot's overrides."""
+    mx, overrides = mjx.put_model(m, impl="jax"), Overrides.of(m)
+
+    def init(p: Perturbation) -> mjx.Data:
+        mxr = overrides.apply(mx, p)
+        return mjx.forward(mxr, mjx.make_data(mxr))
+
+    def step(d: mjx.Data, ctrl: jax.Array, p: Perturbation) -> tuple[mjx.Data, jax.Array]:
+        new = mjx.step(overrides.apply(mx, p), d.replace(ctrl=ctrl))
+        finite = jnp.all(jnp.isfinite(new.qpos)) & jnp.all(jnp.isfinite(new.qvel))
+        return _keep_finite(new, d, finite), finite
+
+    return Physics(name="mjx", init=init, step=step, sensed=lambda d: (d.sensordata, d.qpos),
+                   gravity=lambda p: overrides.apply(mx, p).opt.gravity)
+
+
+class NativeData(NamedTuple):
+    """One robot's native physics: what ``mj_setState`` and the warm start restore, and the last sensors.
+
+    Attributes:
+      state: ``[2·nstate]`` uint32, the float64 ``mjSTATE_FULLPHYSICS`` vector bit for bit.
+      warmstart: ``[2·nv]`` uint32, the float64 ``qacc_warmstart``.
+      sensordata: ``[nsensordata]`` of the last step (positions before its integration, as MJX's).
+      qpos: ``[nq]`` after the last step.
+    """
+
+    state: jax.Array
+    warmstart: jax.Array
+    sensordata: jax.Array
+    qpos: jax.Array
+
+
+def _bits(x: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(x, np.float64).view(np.uint32)
+
+
+def _f64(x: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(x, np.uint32).view(np.float64)
+
+
+def native_threads() -> int:
+    """Threads of each native pool: the cores shared among the local devices (each steps its shard)."""
+    return max(1, (os.cpu_count() or 1) // len(jax.local_devices()))
+
+
+def make_native(m: mujoco.MjModel, threads: int | None = None) -> Physics:
+    """Native MuJoCo through ``native.Stepper``, one host call per batched step."""
+    stepper = native.Stepper(m, native_threads() if threads is None else threads)
+    qpos = slice(1, 1 + m.nq)  # in the state vector (time, qpos, qvel)
+    shape = NativeData(state=jax.ShapeDtypeStruct((2 * stepper.nstate,), jnp.uint32),
+                       warmstart=jax.ShapeDtypeStruct((2 * m.nv,), jnp.uint32),
+                       sensordata=jax.ShapeDtypeStruct((m.nsensordata,), jnp.float32),
+                       qpos=jax.ShapeDtypeStruct((m.nq,), jnp.float32))
+
+    def batched(lead: tuple[int, ...], state: np.ndarray, warm: np.ndarray, sensordata: np.ndarray):
+        """The host's float64 results as ``NativeData`` leaves with the leading batch shape ``lead``."""
+        out = NativeData(state=_bits(state), warmstart=_bits(warm), sensordata=sensordata.astype(np.float32),
+                         qpos=state[:, qpos].astype(np.float32))
+        return jax.tree.map(lambda x: x.reshape(*lead, *x.shape[1:]), out)
+
+    def host_init(tilt, added_mass):
+        return batched(tilt.shape, *stepper.initial(tilt, added_mass))
+
+    def host_step(tilt, added_mass, state, warm, ctrl):
+        flat = lambda x: np.asarray(x).reshape(-1, x.shape[-1])
+        new, warm, sensordata = stepper.step(tilt, added_mass, _f64(flat(state)), _f64(flat(warm)),
+                                             flat(ctrl).astype(np.float64))
+        finite = np.isfinite(new).all(-1)
+        return batched(tilt.shape, new, warm, sensordata), finite.reshape(tilt.shape)
+
+    def init(p: Perturbation) -> NativeData:
+        return jax.pure_callback(host_init, shape, p.tilt, p.added_mass, vmap_method="broadcast_all")
+
+    def step(d: NativeData, ctrl: jax.Array, p: Perturbation) -> tuple[NativeData, jax.Array]:
+        new, finite = jax.pure_callback(host_step, (shape, jax.ShapeDtypeStruct((), jnp.bool_)), p.tilt,
+                                        p.added_mass, d.state, d.warmstart, ctrl, vmap_method="broadcast_all")
+        return _keep_finite(new, d, finite), finite
+
+    g = float(-m.opt.gravity[2])
+    return Physics(name="native", init=init, step=step, sensed=lambda d: (d.sensordata, d.qpos),
+                   gravity=lambda p: gravity(p.tilt, g))
+
+
+def make(name: str, m: mujoco.MjModel | None = None) -> Physics:
+    """The backend ``name`` (``mjx`` or ``native``; ``auto`` resolved) for model ``m`` (default: the biped)."""
+    m = model.load() if m is None else m
+    return {"mjx": make_mjx, "native": make_native}[resolve(name)](m)
