@@ -1,4 +1,4 @@
-"""The online task (Algorithms 3-5) in MJX physics: ramp, target rule, ankle rule, perturbations,
+"""The online task (Algorithms 3-5) in MJX physics (the native backend: test_native.py): ramp, target rule, ankle rule, perturbations,
 NaN isolation, resume, Algorithm 4 retraining and the CLI's bad-input rules.
 
 One small configuration (6 robots: clean, 5° tilt, added mass; 2 each) and one
@@ -20,7 +20,7 @@ from mjx_biped.robot import model, motion, perturbation
 from mjx_biped.tasks.online import env, observe, retrain, task, training
 
 CHUNK = 50
-CONFIG = training.OnlineConfig(chains=2, tilt_deg=5.0, added_mass=perturbation.PAPER_ADDED_MASS, hidden=(8,),
+CONFIG = training.OnlineConfig(physics="mjx", chains=2, tilt_deg=5.0, added_mass=perturbation.PAPER_ADDED_MASS, hidden=(8,),
                              k=50, max_epochs=4, delta_c=0.01, delta_e=0.05, record_every=1,
                              chunk_cycles=CHUNK, max_cycles=2 * CHUNK, checkpoint_every=CHUNK)
 pytestmark = pytest.mark.timeout(900)

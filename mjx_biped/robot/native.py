@@ -8,8 +8,9 @@ robot of a batch by one ``mj_step`` through ``mujoco.rollout.Rollout`` (a
 persistent thread pool), each robot with the ``MjModel`` of its perturbation
 (``perturbation.native``: rotated gravity, the sphere as a geom), and returns
 the new pair and the sensordata.  The warm start after a step is the step's
-``qacc``, recovered exactly from the Euler update ``qvel' = qvel + h·qacc``
-(eulerdamp off: ``assets/biped.xml``), since ``rollout`` returns the state only.
+``qacc``, recovered from the Euler update ``qvel' = qvel + h·qacc`` (eulerdamp
+off: ``assets/biped.xml``; to ~1e-21 of MuJoCo's own), since ``rollout``
+returns the state only.
 Everything a step needs is in its arguments, so the caller may keep the pair in
 a checkpoint and resume bit for bit.
 """
@@ -71,8 +72,12 @@ class Stepper:
         return tuple(np.stack(x) for x in zip(*out))
 
     def step(self, tilt: np.ndarray, added_mass: np.ndarray, state: np.ndarray, warmstart: np.ndarray,
-             ctrl: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """One ``mj_step`` of every robot: ``(state, warmstart, sensordata)`` after it.
+             ctrl: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """One ``mj_step`` of every robot: ``(state, warmstart, sensordata, ok)`` after it.
+
+        ``ok [R]`` is False where the step went non-finite or MuJoCo reset the
+        robot (its instability check restarts a bad state at ``qpos0``, and at
+        time 0): the caller keeps those robots' old state.
 
         Args:
           tilt, added_mass: ``[R]`` each robot's perturbation.
@@ -90,5 +95,6 @@ class Stepper:
                                            initial_warmstart=warmstart)
         finally:
             self._pools.put((pool, datas))
-        new = new[:, 0]
-        return new, (new[:, self.qvel] - state[:, self.qvel]) / self.m.opt.timestep, sensordata[:, 0]
+        new, h = new[:, 0], self.m.opt.timestep
+        ok = np.isfinite(new).all(-1) & (new[:, 0] == state[:, 0] + h)  # state[:, 0] is the time
+        return new, (new[:, self.qvel] - state[:, self.qvel]) / h, sensordata[:, 0], ok

@@ -51,7 +51,7 @@ class Physics(NamedTuple):
       name: ``mjx`` or ``native``.
       init: ``init(p) -> data`` at rest at the model's initial pose, sensors computed.
       step: ``step(data, ctrl [nu], p) -> (data, finite)``: one physics step;
-        a step that goes non-finite leaves ``data`` as it was.
+        a step that goes non-finite (natively: or that MuJoCo resets) leaves ``data`` as it was.
       sensed: ``sensed(data) -> (sensordata [nsensordata], qpos [nq])``.
       gravity: ``gravity(p) -> [3]`` gravity in the floor's frame.
     """
@@ -133,10 +133,9 @@ def make_native(m: mujoco.MjModel, threads: int | None = None) -> Physics:
 
     def host_step(tilt, added_mass, state, warm, ctrl):
         flat = lambda x: np.asarray(x).reshape(-1, x.shape[-1])
-        new, warm, sensordata = stepper.step(tilt, added_mass, _f64(flat(state)), _f64(flat(warm)),
-                                             flat(ctrl).astype(np.float64))
-        finite = np.isfinite(new).all(-1)
-        return batched(tilt.shape, new, warm, sensordata), finite.reshape(tilt.shape)
+        new, warm, sensordata, ok = stepper.step(tilt, added_mass, _f64(flat(state)), _f64(flat(warm)),
+                                                 flat(ctrl).astype(np.float64))
+        return batched(tilt.shape, new, warm, sensordata), ok.reshape(tilt.shape)
 
     def init(p: Perturbation) -> NativeData:
         return jax.pure_callback(host_init, shape, p.tilt, p.added_mass, vmap_method="broadcast_all")
