@@ -96,5 +96,6 @@ class Stepper:
         finally:
             self._pools.put((pool, datas))
         new, h = new[:, 0], self.m.opt.timestep
-        ok = np.isfinite(new).all(-1) & (new[:, 0] == state[:, 0] + h)  # state[:, 0] is the time
+        # A reset restarts the clock (state[:, 0] is the time), except from time 0: there the input tells.
+        ok = np.isfinite(state).all(-1) & np.isfinite(new).all(-1) & (new[:, 0] == state[:, 0] + h)
         return new, (new[:, self.qvel] - state[:, self.qvel]) / h, sensordata[:, 0], ok

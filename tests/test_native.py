@@ -1,0 +1,187 @@
+"""The native physics backend (``robot/native.py``, ``tasks/online/physics.py``): MuJoCo's own stepping,
+one observer for both engines, exact resume, bad input, agreement with MJX, 256 robots without a hang.
+
+The loop tests use test_balance's configuration (6 robots, chunks of 50 cycles) so that each
+backend's loop compiles once for the whole suite.
+"""
+
+import dataclasses
+import os
+import pathlib
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+from test_balance import CHUNK, CONFIG
+
+from mjx_biped.cli import online as online_cli
+from mjx_biped.robot import native, perturbation
+from mjx_biped.tasks.online import env, physics, task, training
+
+NATIVE = dataclasses.replace(CONFIG, physics="native")
+pytestmark = pytest.mark.timeout(900)
+
+
+def test_stepper_follows_mj_step(mj_model):
+    """Rollout's steps with the carried warm start are MuJoCo's own steps (a solver tolerance apart)."""
+    stepper = native.Stepper(mj_model, threads=2)
+    state, warm, _ = stepper.initial(np.zeros(2), np.zeros(2))
+    d = mujoco.MjData(mj_model)
+    mujoco.mj_forward(mj_model, d)
+    ctrl = np.zeros((2, mj_model.nu))
+    ctrl[:, 0] = 0.05  # a set-point away from the pose, so the robot moves
+    d.ctrl[:] = ctrl[0]
+    for _ in range(200):
+        state, warm, sensordata, ok = stepper.step(np.zeros(2), np.zeros(2), state, warm, ctrl)
+        mujoco.mj_step(mj_model, d)
+    assert ok.all()
+    ref = np.empty(stepper.nstate)
+    mujoco.mj_getState(mj_model, d, ref, native.FULLPHYSICS)
+    np.testing.assert_allclose(state, np.stack([ref, ref]), atol=1e-9)
+    np.testing.assert_allclose(warm[0], d.qacc_warmstart, atol=1e-6)
+    assert np.abs(state[0, 1:1 + mj_model.nq] - mj_model.qpos0).max() > 1e-3  # it moved
+
+
+def test_perturbed_models_and_divergence(mj_model):
+    stepper = native.Stepper(mj_model)
+    tilted = stepper.model(float(perturbation.make(1.0, 0.0).tilt), 0.0)
+    np.testing.assert_allclose(tilted.opt.gravity, perturbation.gravity(jnp.deg2rad(1.0), 9.81), rtol=1e-6)
+    loaded = stepper.model(0.0, perturbation.PAPER_ADDED_MASS)
+    assert loaded.body_subtreemass[0] - mj_model.body_subtreemass[0] == pytest.approx(4.18879, abs=1e-4)
+    assert stepper.model(0.0, perturbation.PAPER_ADDED_MASS) is loaded  # built once
+    state, warm, _ = stepper.initial(np.zeros(2), np.zeros(2))
+    state[1, 1 + mj_model.nq] = np.nan  # a NaN velocity: MuJoCo resets the robot; the step reports it
+    _, _, _, ok = stepper.step(np.zeros(2), np.zeros(2), state, warm, np.zeros((2, mj_model.nu)))
+    np.testing.assert_array_equal(ok, [True, False])
+
+
+def test_one_observer_reads_both_engines_alike(mj_model):
+    """The same physical state observed through MJX's sensordata and native sensordata: the frames."""
+    p = perturbation.make(5.0, perturbation.PAPER_ADDED_MASS)
+    nat, mj = physics.make("native", mj_model), physics.make("mjx", mj_model)
+    observer = env.Observer.of(mj_model)
+    d = nat.init(p)
+    ctrl = jnp.zeros(mj_model.nu).at[3].set(0.2)
+    for _ in range(30):
+        before = d
+        d, _ = nat.step(d, ctrl, p)
+    # A step's sensors are those of the state it started from (both engines compute them before integrating):
+    # MJX's forward of that state, with the joints after the step.
+    state = np.asarray(before.state).view(np.float64)
+    qpos, qvel = state[1:1 + mj_model.nq], state[1 + mj_model.nq:1 + mj_model.nq + mj_model.nv]
+    mxr = perturbation.Overrides.of(mj_model).apply(mjx.put_model(mj_model, impl="jax"), p)
+    dm = mjx.forward(mxr, mjx.make_data(mxr).replace(qpos=jnp.asarray(qpos, jnp.float32),
+                                                      qvel=jnp.asarray(qvel, jnp.float32)))
+    a = observer(nat.gravity(p), *nat.sensed(d))
+    b = observer(mj.gravity(p), mj.sensed(dm)[0], d.qpos)
+    # The touch sensors (and the centre of pressure) come out of one contact solve each, which a
+    # single unwarmed float32 solve in MJX does not converge; the agreement test compares their effect.
+    for name in ("joints", "torso", "com", "right_sole", "root_height"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), atol=2e-5, err_msg=name)
+    assert np.abs(np.asarray(a.torso)).max() > 1e-3  # the robot has moved off its initial pose
+
+
+@pytest.fixture(scope="module")
+def native_run(tmp_path_factory):
+    path = tmp_path_factory.mktemp("native") / "full"
+    return training.run(NATIVE, path, progress=False)
+
+
+def test_native_resume_is_bit_exact(tmp_path, native_run):
+    assert training.load_config(native_run.run_dir).physics == "native"
+    training.run(dataclasses.replace(NATIVE, max_cycles=CHUNK), tmp_path / "r", progress=False)
+    resumed = training.run(NATIVE, tmp_path / "r", resume=True, progress=False)
+    key_free = lambda r: jax.tree.leaves(r._replace(chain=r.chain._replace(key=None)))
+    for a, b in zip(key_free(resumed.robots), key_free(native_run.robots)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    a, b = np.load(tmp_path / "r" / "trajectory.npz"), np.load(native_run.run_dir / "trajectory.npz")
+    for k in a.files:
+        np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_a_native_robot_that_diverges_leaves_the_others_alone(native_run):
+    on = env.make(NATIVE.controller)
+    settings = NATIVE.settings()
+    robots = native_run.robots
+    state = np.asarray(robots.data.state).copy()
+    state[1].view(np.float64)[30] = np.nan  # a velocity of robot 1
+    poisoned = robots._replace(data=robots.data._replace(state=jnp.asarray(state)))
+    a, _ = on.run(robots, settings, CHUNK)
+    b, _ = on.run(poisoned, settings, CHUNK)
+    assert int(b.status[1]) == task.Verdict.DIVERGED
+    others = np.arange(len(b.status)) != 1
+    for x, y in zip(jax.tree.leaves(a.data), jax.tree.leaves(b.data)):
+        np.testing.assert_array_equal(np.asarray(x)[others], np.asarray(y)[others])
+
+
+def test_cli_rejects_an_unknown_backend(tmp_path, capsys):
+    with pytest.raises(SystemExit) as stop:  # argparse checks the declared choices
+        online_cli.main(["--physics", "gpu", "--run-dir", str(tmp_path / "x")])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--physics" in err and "native" in err
+    assert not (tmp_path / "x").exists()
+
+
+def test_a_run_resumes_only_with_its_backend(native_run, capsys):
+    before = {p: p.stat().st_mtime_ns for p in native_run.run_dir.rglob("*")}
+    assert online_cli.main(["--run-dir", str(native_run.run_dir), "--resume", "--physics", "mjx"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--physics native" in err
+    with pytest.raises(training.ConfigError, match="--physics native"):
+        training.run(dataclasses.replace(NATIVE, physics="mjx"), native_run.run_dir, resume=True, progress=False)
+    assert {p: p.stat().st_mtime_ns for p in native_run.run_dir.rglob("*")} == before
+    # auto is the backend it stands for here, so it resumes (nothing to run: max cycles reached).
+    assert online_cli.main(["--run-dir", str(native_run.run_dir), "--resume", "--physics", "auto",
+                            "--no-progress"]) == 0
+
+
+AGREE_CYCLES = 2000
+
+
+def _drive(config):
+    """``AGREE_CYCLES`` cycles of zero networks (outputs 0, never annealed): the set-points follow the motion."""
+    on, settings = env.make(config.controller), config.settings()
+    robots = training.init_robots(config, on, settings)
+    robots = robots._replace(chain=robots.chain._replace(params=jnp.zeros_like(robots.chain.params)))
+    recs = []
+    for _ in range(AGREE_CYCLES // CHUNK):
+        robots, rec = on.run(robots, settings, CHUNK)
+        recs.append(jax.tree.map(np.asarray, rec))
+    return robots, jax.tree.map(lambda *x: np.concatenate(x), *recs)
+
+
+def test_native_and_mjx_agree_over_2000_cycles():
+    """Same networks, same set-point rule, every perturbation group, 8 s of simulated time.
+
+    Tolerances: MJX runs float32 with Newton 4 iterations / 8 line searches, which never meets the
+    solver's tolerance (DESIGN.md §4), against MuJoCo's float64; the two drift apart by rounding and
+    the unconverged solves only.  Measured over these 2,000 cycles: root 0.27 mm, joints 0.52 mrad,
+    COM 0.10 mm; the bounds are 4x that (1 mm, 2 mrad, 0.5 mm), well under what separates a robot
+    that stands from one that falls (the COM's 85 mm margin, a 150 mm drop of the root).
+    """
+    config = dataclasses.replace(CONFIG, max_epochs=0, delta_c=training.OnlineConfig().delta_c)
+    (r_mjx, a), (r_nat, b) = _drive(config), _drive(dataclasses.replace(config, physics="native"))
+    np.testing.assert_array_equal(a.status, b.status)  # the same verdicts, in the same cycles
+    np.testing.assert_array_equal(r_mjx.finished, r_nat.finished)
+    assert (r_mjx.status == task.Verdict.COMPLETED).any()  # the motion did something
+    run = (a.status == task.Verdict.RUNNING)[..., None]
+    for name, x, y, tol in (("root height", a.root[..., 2:3], b.root[..., 2:3], 1e-3),
+                            ("joints", a.joints, b.joints, 2e-3), ("COM", a.com, b.com, 5e-4)):
+        err = np.abs(np.where(run, x - y, 0.0)).max()
+        assert err <= tol, f"{name}: {err:.2e} > {tol:.0e}"
+
+
+def test_256_robots_finish_in_a_subprocess(tmp_path):
+    """256 native robots on the CLI's devices: the run ends (MJX at this size once hung, DESIGN.md §4)."""
+    cmd = [sys.executable, "-m", "mjx_biped.online", "--chains", "128", "--added-mass", "0", "--max-cycles", "50", "--chunk-cycles", "50",
+           "--record-every", "25", "--run-dir", str(tmp_path / "big"), "--no-progress", "--physics", "native"]
+    env_vars = {**os.environ, "PYTHONPATH": str(pathlib.Path(__file__).resolve().parents[1])}
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env_vars)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "physics: native" in out.stdout and "50 cycles" in out.stdout
