@@ -106,7 +106,8 @@ class Env:
         energy = functools.partial(task.energy, controller.mlp, com)
         return cls(controller=controller, physics=physics.make(controller.physics, m),
                    observer=Observer.of(m), com=com, lean=jnp.asarray(task.lean_directions(m)), energy=energy,
-                   kernel=sa.make_kernel(sa.Config(n_params=controller.n_params, k=controller.k), energy),
+                   kernel=sa.make_kernel(sa.Config(n_params=controller.n_params, k=controller.k), energy,
+                                         task.incremental(controller.mlp, com)),
                    root_z0=float(m.qpos0[2]), nu=m.nu)
 
     def observe(self, data, settings: Settings) -> Observation:

@@ -150,17 +150,73 @@ Com = Callable[[jax.Array], jax.Array]  # kinematics.make_com: posture [20] -> C
 
 def outputs(mlp: MLP, params: jax.Array, x: jax.Array) -> jax.Array:
     """The eight networks' outputs ``[..., 8]`` for inputs ``x [..., 44]``; ``params [P]`` holds all eight."""
-    nets = params.reshape(len(NET_JOINTS), mlp.n_params)
-    return jax.vmap(mlp.apply, in_axes=(0, None), out_axes=-1)(nets, x)[..., 0, :]
+    return _apply_nets(mlp, params.reshape(len(NET_JOINTS), mlp.n_params), x)
+
+
+def _apply_nets(mlp: MLP, nets: jax.Array, x: jax.Array) -> jax.Array:
+    """Networks ``nets [k, n]`` on one input ``x [44]``: ``[k]``.
+
+    With one hidden layer the sums run input by input as elementwise adds, so a
+    network's output rounds the same whatever k is (a dot's reduction order
+    depends on its shape): ``incremental``'s one network agrees with
+    ``outputs``' eight to the bit.
+    """
+    if len(mlp.sizes) != 3:
+        return jax.vmap(mlp.apply, in_axes=(0, None), out_axes=-1)(nets, x)[..., 0, :]
+    n_in, hid, _ = mlp.sizes
+    k = nets.shape[0]
+    w1 = nets[:, :n_in * hid].reshape(k, n_in, hid)
+    at = n_in * hid
+    z = nets[:, at:at + hid]  # b1 [k, H]
+    for i in range(n_in):
+        z = z + x[i] * w1[:, i]
+    h = jnp.tanh(z)
+    at += hid
+    out = nets[:, at + hid]  # b2 [k]
+    for j in range(hid):
+        out = out + h[:, j] * nets[:, at + j]
+    return out
 
 
 def energy(mlp: MLP, com: Com, params: jax.Array, task: Task) -> jax.Array:
     """Algorithm 3's error, the largest over the networks: ``α·max|target − output| + β·cm``."""
-    out = outputs(mlp, params, task.x)
+    return error_of(com, outputs(mlp, params, task.x), task)
+
+
+def error_of(com: Com, out: jax.Array, task: Task) -> jax.Array:
+    """``energy`` from the eight networks' outputs ``out [8]``."""
     posture = task.target.at[NET_SLOT].set(out)
     cm = jnp.sqrt(jnp.sum((com(posture)[:2] + task.com_offset) ** 2))
     w = task.weights
     return w.alpha * jnp.max(jnp.abs(task.target[NET_SLOT] - out)) + w.beta * cm
+
+
+def incremental(mlp: MLP, com: Com) -> sa.Incremental | None:
+    """``energy`` for one-weight proposals (``sa.Incremental``), re-evaluating only the network that changes.
+
+    The cache is the eight outputs ``[8]`` of the epoch's current parameters; a
+    proposal to weight ``idx`` runs network ``idx // n`` alone on its own
+    ``n`` parameters (the other seven outputs come from the cache), so neither
+    the 8·n-parameter vector nor the other networks are touched.  Each output
+    is computed as ``outputs`` computes it, so the energy is ``energy``'s to the
+    bit.  None (every proposal evaluates ``energy``) for deeper networks.
+    """
+    if len(mlp.sizes) != 3:
+        return None
+    n = mlp.n_params
+
+    def prepare(params: jax.Array, task: Task) -> tuple[jax.Array, jax.Array]:
+        out = outputs(mlp, params, task.x)
+        return error_of(com, out, task), out
+
+    def propose(out: jax.Array, params: jax.Array, idx: jax.Array, step: jax.Array, task: Task):
+        i = jnp.reshape(idx, ())
+        net = i // n
+        theta = jax.lax.dynamic_slice(params, (net * n,), (n,)).at[i - net * n].add(jnp.reshape(step, ()))
+        out = out.at[net].set(_apply_nets(mlp, theta[None], task.x)[0])
+        return error_of(com, out, task), out
+
+    return sa.Incremental(prepare=prepare, propose=propose)
 
 
 def task_for(x: jax.Array, target: jax.Array, balance: jax.Array, obs: Observation, single: jax.Array,
