@@ -43,7 +43,6 @@ import copy
 import dataclasses
 import datetime
 import json
-import math
 import os
 import platform
 import shlex
@@ -57,7 +56,7 @@ from typing import NamedTuple
 from common import code_version, cpu_model, peak_rss_mib, publish, spread
 
 CONFIG_KW = dict(tilt_deg=0.0, added_mass=0.0, delta_c=0.0005)  # clean robots only; Δc large enough to move
-ROBOTS = (1, 64, 256)
+ROBOTS = (1, 12, 64, 256)
 QUICK_ROBOTS = (1, 64)
 NATIVE_THREADS = 2
 IDLE_S = 60  # a worker without CPU time for this long has deadlocked
@@ -72,13 +71,17 @@ class Kind(NamedTuple):
     min_robots: int = 1  # measured only from min_robots to max_robots robots (to keep the whole run short)
     max_robots: int = 1 << 30
     default: bool = True  # False: only with --only
+    physics: str = "mjx"  # the loop rows' backend (OnlineConfig.physics)
 
 
 KINDS = (Kind(name="mjx", label="bare MJX (f32, Newton 4/8)", x64=False),
-         Kind(name="loop-nosa", label="loop, no SA (max_epochs = 0)", x64=False),
-         Kind(name="loop", label="loop, SA as configured", x64=False),
+         Kind(name="loop-nosa", label="MJX loop, no SA (max_epochs = 0)", x64=False),
+         Kind(name="loop", label="MJX loop, SA as configured", x64=False),
+         Kind(name="native-loop-nosa", label="native loop, no SA (max_epochs = 0)", x64=False, physics="native"),
+         Kind(name="native-loop", label="native loop, SA as configured", x64=False, physics="native"),
          Kind(name="mjx-fast", label="bare MJX (f64, Newton 1/4)", x64=True, min_robots=64, max_robots=64),
-         Kind(name="loop-nosa-buf1", label="loop, no SA, Algorithm 4 buffer of 1 pair", x64=False, default=False))
+         Kind(name="loop-nosa-buf1", label="MJX loop, no SA, Algorithm 4 buffer of 1 pair", x64=False,
+              default=False))
 KIND = {k.name: k for k in KINDS}
 
 
@@ -195,7 +198,7 @@ def compiled_call(kind: Kind, config, m, ctrl, robots: int, plan: Plan):
         controller = dataclasses.replace(controller, buffer_size=1)
     on = env.make(controller)
     settings = config.settings()
-    if kind.name.startswith("loop-nosa"):
+    if "loop-nosa" in kind.name:
         settings = settings._replace(max_epochs=jnp.zeros_like(settings.max_epochs))
     state = jax.block_until_ready(training.init_robots(config, on, settings))
     return (lambda s: on.run(s, settings, plan.cycles)[0]), state, runner.device_count_for(robots)
@@ -284,7 +287,7 @@ def worker(kind: Kind, robots: int, plan: Plan) -> dict:
     from mjx_biped.tasks.online import training
 
     rss_import = peak_rss_mib()
-    config = training.OnlineConfig(chains=robots, **CONFIG_KW)
+    config = training.OnlineConfig(chains=robots, physics=kind.physics, **CONFIG_KW)
     m = model.load()
     if kind.name == "mjx-fast":
         m = copy.deepcopy(m)  # model.load() is cached: never mutate it
@@ -356,7 +359,7 @@ def ratio(r: dict) -> float:
 def note(r: dict) -> str:
     if "epochs_mean" in r:
         standing = f"{r['running']}/{r['robots']} running, {r['fell']} fell, median target {r['target'] + 1:.0f}"
-        if r["kind"] == "loop":
+        if r["kind"].endswith("loop"):
             return (f"SA epochs per robot-cycle: mean {r['epochs_mean']:.2f}, busiest robot "
                     f"{r['epochs_max']:.2f}; {standing}")
         return standing
@@ -373,15 +376,20 @@ def where_time_goes(results: list[dict]) -> list[str]:
         rate = {r["kind"]: statistics.median(r["rates"]) for r in results if r["robots"] == robots and "rates" in r}
         us = {k: 1e6 / v for k, v in rate.items()}
         native = [x for r in results if r["robots"] == robots and "rates" in r for x in r["native_rates"]]
-        if not {"mjx", "loop-nosa", "loop"} <= set(us) or not native:
+        if not native:
             continue
-        total = us["loop"]
-        parts = [("MJX step", us["mjx"]), ("networks + ankle rule + verdicts", us["loop-nosa"] - us["mjx"]),
-                 ("SA", us["loop"] - us["loop-nosa"])]
-        text = ", ".join(f"{name} {v:.1f} ({100 * v / total:.0f}%)" for name, v in parts)
-        fast = f"; MJX f64 1/4 alone {us['mjx-fast']:.1f}" if "mjx-fast" in us else ""
-        lines.append(f"- {robots} robot{'s' if robots > 1 else ''}: loop {total:.1f} µs per robot-step (wall, all "
-                     f"cores) = {text}{fast}; native {1e6 / statistics.median(native):.1f}.")
+        us["native"] = 1e6 / statistics.median(native)
+        for physics, bare, prefix in (("MJX", "mjx", ""), ("native", "native", "native-")):
+            if not {bare, f"{prefix}loop-nosa", f"{prefix}loop"} <= set(us):
+                continue
+            total = us[f"{prefix}loop"]
+            parts = [(f"{physics} step (bare)", us[bare]),
+                     ("networks + ankle rule + verdicts" + (" + host call" if prefix else ""),
+                      us[f"{prefix}loop-nosa"] - us[bare]), ("SA", us[f"{prefix}loop"] - us[f"{prefix}loop-nosa"])]
+            text = ", ".join(f"{name} {v:.1f} ({100 * v / total:.0f}%)" for name, v in parts)
+            fast = f"; MJX f64 1/4 alone {us['mjx-fast']:.1f}" if "mjx-fast" in us and not prefix else ""
+            lines.append(f"- {robots} robot{'s' if robots > 1 else ''}, {physics} loop: {total:.1f} µs per "
+                         f"robot-step (wall, all cores) = {text}{fast}; bare native (2 threads) {us['native']:.1f}.")
     return lines
 
 
@@ -402,13 +410,23 @@ def table(results: list[dict]) -> list[str]:
     return rows
 
 
-def target_verdict(results: list[dict]) -> str:
-    """The full loop's ratio to native at each robot count, and whether the best meets 0.9x."""
-    loops = {r["robots"]: ratio(r) for r in results if r["kind"] == "loop" and "rates" in r}
-    best = max(loops.values()) if loops else math.nan
-    return ("not measured" if math.isnan(best) else
-            ", ".join(f"{n}: {v:.2f}x" for n, v in sorted(loops.items()))
-            + (" — met" if best >= 0.9 else " — **NOT met**"))
+TARGETS = (("native-loop", 64, 0.7), ("native-loop", 12, 0.5))  # (kind, robots, least x native)
+
+
+def target_verdict(results: list[dict]) -> list[str]:
+    """The issue's targets: the native loop against bare native; the MJX loop against bare MJX."""
+    ok = {(r["kind"], r["robots"]): r for r in results if "rates" in r}
+    lines = []
+    for kind, robots, least in TARGETS:
+        r = ok.get((kind, robots))
+        got = "not measured" if r is None else f"{ratio(r):.2f}x" + (" — met" if ratio(r) >= least else " — **NOT met**")
+        lines.append(f"- target: {KIND[kind].label} at {robots} robots >= {least:g}x bare native: {got}")
+    for robots in sorted({n for _, n in ok}):
+        if ("loop", robots) in ok and ("mjx", robots) in ok:
+            v = statistics.median(ok[("loop", robots)]["rates"]) / statistics.median(ok[("mjx", robots)]["rates"])
+            lines.append(f"- target: MJX loop at {robots} robots >= 0.8x bare MJX: {v:.2f}x"
+                         + (" — met" if v >= 0.8 else " — **NOT met**"))
+    return lines
 
 
 def render(results: list[dict], command: str, plan: Plan, quick: bool, load: tuple) -> str:
@@ -427,7 +445,9 @@ def render(results: list[dict], command: str, plan: Plan, quick: bool, load: tup
         "",
         "Physics steps per second (robots x control cycles / wall time) of the online loop "
         "(`env.make(config.controller).run`: eight 44-20-1 networks, SA while the error is above Δe, "
-        "the ankle rule, one `mjx.step` per cycle) built from `OnlineConfig(chains=R, tilt_deg=0, added_mass=0, "
+        "the ankle rule, one physics step per cycle: `mjx.step`, or natively one host call per cycle into "
+        "`mujoco.rollout` for the whole batch) built from `OnlineConfig(chains=R, physics=..., tilt_deg=0, "
+        "added_mass=0, "
         f"delta_c={CONFIG_KW['delta_c']:g})` (clean robots on the frontal motion; every other setting the "
         "default), and the same robots and chunk as bare MJX, against native MuJoCo stepping the same model "
         f"with the same number of robots on {NATIVE_THREADS} threads (`mujoco.rollout.Rollout`, open loop: "
@@ -435,7 +455,7 @@ def render(results: list[dict], command: str, plan: Plan, quick: bool, load: tup
         "",
         *table(results),
         "",
-        f"- target: the full loop >= 0.9x native: {target_verdict(results)}",
+        *target_verdict(results),
         "",
         "Where the time goes (µs per robot-step, from the differences between the rows; the stages "
         "run one after another inside each cycle):",
