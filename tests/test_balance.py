@@ -228,3 +228,42 @@ def test_the_lean_step_reaches_the_first_stable_position_search():
     np.testing.assert_array_equal(np.asarray(CONFIG.settings().motion)[:, 0],
                                   np.repeat([motion.first_stable_position(*g[1:]) for g in CONFIG.groups()],
                                             CONFIG.chains, axis=0))
+
+
+def test_incremental_energy_is_the_full_one_to_the_bit(mj_model):
+    """One-weight proposals re-evaluate one network (``task.incremental``): the same energies, the same chains."""
+    import functools
+
+    from mjx_biped.engine import sa
+    from mjx_biped.robot import kinematics
+
+    c = CONFIG.controller
+    com = kinematics.make_com(mj_model, "left")
+    full = functools.partial(task.energy, c.mlp, com)
+    inc = task.incremental(c.mlp, com)
+    settings = jax.tree.map(lambda x: x[:4], CONFIG.settings().sa)
+    key = jax.random.key(3)
+    x = jax.random.normal(key, (4, observe.N_INPUTS))
+    t = task.Task(x=x, target=jnp.zeros((4, 20)).at[:, 1].set(0.3), com_offset=jnp.zeros((4, 2)),
+                  weights=settings.task)
+    params = jax.random.uniform(key, (4, c.n_params), minval=-0.1, maxval=0.1)
+    idx = jax.random.randint(key, (4, 64, 1), 0, c.n_params)
+    step = jax.random.uniform(key, (4, 64, 1), minval=-0.05, maxval=0.05)
+    e_full = jax.jit(jax.vmap(jax.vmap(lambda p, i, s, tt: full(p.at[i].add(s), tt), (None, 0, 0, None))))(
+        params, idx, step, t)
+    e_inc = jax.jit(jax.vmap(lambda p, i, s, tt: jax.vmap(
+        lambda i1, s1: inc.propose(inc.prepare(p, tt)[1], p, i1, s1, tt)[0])(i, s)))(params, idx, step, t)
+    np.testing.assert_array_equal(e_inc, e_full)
+    # The kernel's chains, with and without it (the learning trajectory of Algorithm 3's inner loop).
+    s = settings._replace(task=t)
+    states = []
+    for incremental in (None, inc):
+        kernel = sa.make_kernel(sa.Config(n_params=c.n_params, k=c.k), full, incremental)
+        state = jax.vmap(kernel.init)(jax.random.split(key, 4), params, s)
+        step_fn = jax.jit(jax.vmap(lambda st, se: kernel.step(st, se)[0]))
+        for _ in range(6):
+            state = step_fn(state, s)
+        states.append(state._replace(key=jax.random.key_data(state.key)))
+    for a, b in zip(*states):
+        np.testing.assert_array_equal(a, b)
+    assert int(states[0].accepted.min()) > 0  # the chains moved
