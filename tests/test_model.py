@@ -31,7 +31,7 @@ def test_dof_joint_sensor_counts(mj_model):
     assert len(model.JOINT_NAMES) == 16 and mj_model.nu == 16
     assert mj_model.nq == 7 + 16 and mj_model.nv == 6 + 16  # free root + 16 hinges
     assert np.sum(b.dof_joint < 0) == 4  # waist and neck are welded
-    assert mj_model.nsensor == 9 and len(b.foot_sensor_adr) == 8
+    assert mj_model.nsensor == 9 + 17 and len(b.foot_sensor_adr) == 8  # + the observer's 17 frame sensors
     touch = [i for i in range(mj_model.nsensor) if mj_model.sensor(i).type == mujoco.mjtSensor.mjSENS_TOUCH]
     np.testing.assert_array_equal(mj_model.sensor_adr[touch], b.foot_sensor_adr)
     assert mj_model.sensor(model.COM_SENSOR).type == mujoco.mjtSensor.mjSENS_SUBTREECOM
@@ -86,3 +86,19 @@ def test_stands_still_in_mjx_for_two_seconds(mj_model):
     assert np.max(np.abs(root[:, 2] - 0.97)) < 0.02
     assert np.max(np.abs(root[:, :2])) < 0.02
     np.testing.assert_allclose(np.asarray(d.qpos[7:]), 0.0, atol=1e-3)
+
+
+def test_frame_sensors_copy_the_frames_the_observer_reads(mj_model):
+    """Frame sensors are the root's and the soles' frames and the corners' positions, exactly (both engines)."""
+    b = model.index(mj_model)
+    d = mujoco.MjData(mj_model)
+    d.qpos[:] = model.qpos_of(mj_model, np.linspace(-0.3, 0.3, len(model.DOF_NAMES)))
+    d.qpos[3:7] = [0.99, 0.05, -0.08, 0.02]
+    mujoco.mj_forward(mj_model, d)
+    s = d.sensordata
+    np.testing.assert_array_equal(s[b.root_axes_adr], d.xmat[b.root_body].reshape(3, 3).T)
+    np.testing.assert_array_equal(s[b.root_pos_adr], d.xpos[b.root_body])
+    np.testing.assert_array_equal(s[b.sole_pos_adr], d.site_xpos[b.sole_site])
+    np.testing.assert_array_equal(s[b.sole_axes_adr], d.site_xmat[b.sole_site[0]].reshape(3, 3).T)
+    corners = [mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, n) for n in model.FOOT_SENSOR_NAMES]
+    np.testing.assert_array_equal(s[b.corner_pos_adr], d.site_xpos[corners])
