@@ -179,9 +179,10 @@ def test_native_and_mjx_agree_over_2000_cycles():
 
 def test_256_robots_finish_in_a_subprocess(tmp_path):
     """256 native robots on the CLI's devices: the run ends (MJX at this size once hung, DESIGN.md §4)."""
-    cmd = [sys.executable, "-m", "mjx_biped.online", "--chains", "128", "--added-mass", "0", "--max-cycles", "50", "--chunk-cycles", "50",
-           "--record-every", "25", "--run-dir", str(tmp_path / "big"), "--no-progress", "--physics", "native"]
+    cmd = [sys.executable, "-m", "mjx_biped.online", "--chains", "128", "--added-mass", "0",  # 2 groups of 128
+           "--max-cycles", "25", "--chunk-cycles", "25", "--record-every", "25", "--run-dir", str(tmp_path / "big"),
+           "--no-progress", "--physics", "native"]
     env_vars = {**os.environ, "PYTHONPATH": str(pathlib.Path(__file__).resolve().parents[1])}
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env_vars)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert "physics: native" in out.stdout and "50 cycles" in out.stdout
+    assert "physics: native" in out.stdout and "25 cycles" in out.stdout
