@@ -154,7 +154,7 @@ def outputs(mlp: MLP, params: jax.Array, x: jax.Array) -> jax.Array:
 
 
 def _apply_nets(mlp: MLP, nets: jax.Array, x: jax.Array) -> jax.Array:
-    """Networks ``nets [k, n]`` on one input ``x [44]``: ``[k]``.
+    """Networks ``nets [k, n]`` on inputs ``x [..., 44]``: ``[..., k]``.
 
     With one hidden layer the sums run input by input as elementwise adds, so a
     network's output rounds the same whatever k is (a dot's reduction order
@@ -169,12 +169,12 @@ def _apply_nets(mlp: MLP, nets: jax.Array, x: jax.Array) -> jax.Array:
     at = n_in * hid
     z = nets[:, at:at + hid]  # b1 [k, H]
     for i in range(n_in):
-        z = z + x[i] * w1[:, i]
+        z = z + x[..., i, None, None] * w1[:, i]  # [..., k, H]
     h = jnp.tanh(z)
     at += hid
     out = nets[:, at + hid]  # b2 [k]
     for j in range(hid):
-        out = out + h[:, j] * nets[:, at + j]
+        out = out + h[..., j] * nets[:, at + j]
     return out
 
 
