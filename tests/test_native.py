@@ -67,16 +67,17 @@ def test_one_observer_reads_both_engines_alike(mj_model):
     observer = env.Observer.of(mj_model)
     d = nat.init(p)
     ctrl = jnp.zeros(mj_model.nu).at[3].set(0.2)
+    step = jax.jit(lambda d: nat.step(d, ctrl, p)[0])
     for _ in range(30):
         before = d
-        d, _ = nat.step(d, ctrl, p)
+        d = step(d)
     # A step's sensors are those of the state it started from (both engines compute them before integrating):
     # MJX's forward of that state, with the joints after the step.
     state = np.asarray(before.state).view(np.float64)
     qpos, qvel = state[1:1 + mj_model.nq], state[1 + mj_model.nq:1 + mj_model.nq + mj_model.nv]
     mxr = perturbation.Overrides.of(mj_model).apply(mjx.put_model(mj_model, impl="jax"), p)
-    dm = mjx.forward(mxr, mjx.make_data(mxr).replace(qpos=jnp.asarray(qpos, jnp.float32),
-                                                      qvel=jnp.asarray(qvel, jnp.float32)))
+    forward = jax.jit(lambda q, v: mjx.forward(mxr, mjx.make_data(mxr).replace(qpos=q, qvel=v)))
+    dm = forward(jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32))
     a = observer(nat.gravity(p), *nat.sensed(d))
     b = observer(mj.gravity(p), mj.sensed(dm)[0], d.qpos)
     # The touch sensors (and the centre of pressure) come out of one contact solve each, which a
