@@ -60,9 +60,10 @@ def test_the_sweep_lists_are_derived():
     assert fields.traced_fields(RunConfig) == frozenset(VARIANTS) | {
         "posture_weight", "floor_weight", "range_weight", "support_weight"}
     assert set(RunConfig.__dataclass_fields__) - fields.identity_fields(RunConfig) == {
-        "seed", "chains", "epochs", "chunk_epochs", "checkpoint_every", "target_energy"}
-    assert fields.resumable(RunConfig) == {"epochs", "chunk_epochs", "checkpoint_every"}
-    assert fields.resumable(online_training.OnlineConfig) == {"max_cycles", "chunk_cycles", "checkpoint_every"}
+        "seed", "chains", "epochs", "chunk_epochs", "checkpoint_every", "target_energy", "watchdog_minutes"}
+    assert fields.resumable(RunConfig) == {"epochs", "chunk_epochs", "checkpoint_every", "watchdog_minutes"}
+    assert fields.resumable(online_training.OnlineConfig) == {"max_cycles", "chunk_cycles", "checkpoint_every",
+                                                              "watchdog_minutes"}
 
 
 def test_traced_fields_stack_into_one_program():

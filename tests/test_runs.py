@@ -292,3 +292,33 @@ def test_an_unwritable_destination_is_one_error_before_anything_is_made(tmp_path
                 rundir.check_destination(locked / "run", overwrite=False)
     finally:
         os.chmod(locked, 0o700)
+
+
+@pytest.mark.parametrize("kind", ["offline", "online"])
+def test_runs_check_their_destination_before_compiling(tmp_path, monkeypatch, kind):
+    if kind == "offline":
+        from mjx_biped.tasks.offline import training as runs
+        from mjx_biped.tasks.offline.config import RunConfig as Config
+        monkeypatch.setattr(runs, "make_engine", lambda *a: pytest.fail("compiled before checking"))
+        go = lambda path, **kw: runs.train(Config(chains=2, epochs=1), path, progress=False, **kw)
+    else:
+        from mjx_biped.tasks.online import training as runs
+        from mjx_biped.tasks.online.config import OnlineConfig as Config
+        monkeypatch.setattr(runs.env, "make", lambda *a: pytest.fail("compiled before checking"))
+        go = lambda path, **kw: runs.run(Config(chains=1, max_cycles=25), path, progress=False, **kw)
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ConfigError, match="cannot write .*file/run: .*file is not a writable directory"):
+        go(tmp_path / "file" / "run")
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "notes.txt").write_text("x")
+    with pytest.raises(ConfigError, match="is not empty"):
+        go(tmp_path / "full")
+    with pytest.raises(ConfigError, match="no config.json"):
+        go(tmp_path / "none", resume=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "full"]
+    assert [p.name for p in (tmp_path / "full").iterdir()] == ["notes.txt"]
+
+
+def test_a_watchdog_of_zero_minutes_is_none():
+    assert loop.watchdog(0.0, "x") is None
+    assert loop.watchdog(1.5, "x") == loop.Watchdog(seconds=90.0, what="x")

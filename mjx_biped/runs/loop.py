@@ -51,6 +51,11 @@ class Watchdog(NamedTuple):
 EXIT_CODE = 3  # a stalled run (the watchdog), distinct from bad input (2)
 
 
+def watchdog(minutes: float, what: str) -> Watchdog | None:
+    """The watchdog of a config's ``watchdog_minutes`` (None for 0: wait forever)."""
+    return Watchdog(seconds=60.0 * minutes, what=what) if minutes > 0 else None
+
+
 @contextlib.contextmanager
 def _watching(watchdog: Watchdog | None, step: int) -> Iterator[None]:
     """Arms the watchdog for one chunk from ``step``."""

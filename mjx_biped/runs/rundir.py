@@ -275,6 +275,17 @@ class RunDir:
             log.create()
         self.write_config(config)
 
+    def check(self, resume: bool, overwrite: bool) -> None:
+        """What ``create`` or ``resume`` would refuse of the directory itself, changing nothing (run it before
+        any compile): a fresh run's destination (``check_destination``), or a resumed run's config.json and
+        writability."""
+        if not resume:
+            check_destination(self.path, overwrite)
+            return
+        if not (self.path / "config.json").is_file():
+            raise ConfigError(f"{self.path} is not a run directory (no config.json): nothing to resume")
+        check_writable(self.path)
+
     def resume(self, config: JsonConfig, step: int, total: int, unit: str, total_flag: str) -> None:
         """Continues a run restored at ``step``: refuses one past ``total``, rewinds every log to ``step``
         and writes ``config`` (the resumable fields may have changed), only once every check has passed."""

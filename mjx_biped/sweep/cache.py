@@ -17,7 +17,7 @@ import zipfile
 
 import numpy as np
 
-from mjx_biped.runs.rundir import atomic_write, write_text
+from mjx_biped.runs.rundir import atomic_write, check_writable, write_text
 from mjx_biped.sweep.grouping import Group, run_configs
 from mjx_biped.sweep.spec import Sweep, SweepError, canonical, digest
 
@@ -25,6 +25,7 @@ from mjx_biped.sweep.spec import Sweep, SweepError, canonical, digest
 def prepare_dir(sweep: Sweep) -> None:
     """Creates the sweep directory, refusing a non-empty folder that is not a sweep directory."""
     out = sweep.out
+    check_writable(out)
     if out.exists() and not out.is_dir():
         raise SweepError(f"{out} exists and is not a directory")
     if out.exists() and any(out.iterdir()) and not (out / "sweep.toml").is_file():

@@ -57,7 +57,8 @@ def run_group(sweep: Sweep, group: Group, on_chunk: Callable[[int], None] = lamb
     infos = []  # one host copy per chunk, leaves [n, S, C]
     state = loop.run(state, 0, static.epochs, training.chunk_runner(runner, settings), training.chunk_rule(static),
                      sink=lambda epoch, info: infos.append(info), after_chunk=training.between_chunks(static, settings),
-                     progress=lambda n, st, info: on_chunk(n * len(runs) * static.chains * static.k)).state
+                     progress=lambda n, st, info: on_chunk(n * len(runs) * static.chains * static.k),
+                     watchdog=loop.watchdog(static.watchdog_minutes, f"python -m mjx_biped.sweep: group {group.id}")).state
     real = len(group.members)
     info = jax.tree.map(lambda *xs: np.moveaxis(np.concatenate(xs, 0), 0, 1)[:real], *infos)  # [S, E, C]
     rep = jax.tree.map(lambda x: np.asarray(x)[:real], report(state.best_params, settings.task))

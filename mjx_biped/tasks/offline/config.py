@@ -65,6 +65,9 @@ class RunConfig(JsonConfig):
                               identity=False)
     checkpoint_every: int = param(100, help="epochs between orbax checkpoints, saved at the end of the chunk that "
                                   "reaches each multiple and at the end", low=1, resumable=True, identity=False)
+    watchdog_minutes: float = param(30.0, low=0.0, resumable=True, identity=False,
+                                    help="stop with one line and exit code 3 if one chunk (its compile included) runs "
+                                         "longer than this: a hang; 0 = never")
     energy: str = param("paper", group="beyond", choices=objective.ENERGIES,
                         help="what is annealed: 'paper' = Eq. 3; 'feasible' = Eq. 3 + --posture-weight x RMS posture "
                              "error (rad) + --floor-weight x floor depth (m) + --range-weight x joint-range excess "

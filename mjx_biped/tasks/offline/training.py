@@ -271,6 +271,7 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
     """
     config.validate()
     rd = run_directory(run_dir)
+    rd.check(resume, overwrite)  # before any compile
     runner, report_fn = make_engine(config)
     settings, state = start(config, runner)
     if resume:
@@ -290,7 +291,8 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
         done = loop.run(state, first, config.epochs, chunk_runner(runner, settings), chunk_rule(config),
                         sink=lambda epoch, info: metrics.append(metric_rows(info, epoch)),
                         after_chunk=between_chunks(config, settings, swaps, polishes),
-                        checkpoint=loop.Checkpointing(every=config.checkpoint_every, save=ckpt.save), progress=bar)
+                        checkpoint=loop.Checkpointing(every=config.checkpoint_every, save=ckpt.save), progress=bar,
+                        watchdog=loop.watchdog(config.watchdog_minutes, "python -m mjx_biped.anneal"))
     seconds = time.perf_counter() - t_start
     state, info = done.state, done.outputs
     report = jax.tree.map(lambda x: np.asarray(x)[0], batch_report(report_fn)(state.best_params, settings.task))

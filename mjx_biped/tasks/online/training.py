@@ -102,6 +102,7 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
     config.validate()
     config = config.resolved()
     rd = run_directory(run_dir)
+    rd.check(resume, overwrite)  # before any compile
     if resume:
         made = load_config(rd.path).physics
         if made != config.physics:
@@ -136,7 +137,8 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
                         sink=lambda c, rec: records.write(c, jax.tree.map(np.asarray, rec)._asdict()),
                         checkpoint=loop.Checkpointing(every=config.checkpoint_every,
                                                       save=lambda c, r: ckpt.save(c, _on_disk(r, c))),
-                        stop=_decided, progress=bar)
+                        stop=_decided, progress=bar,
+                        watchdog=loop.watchdog(config.watchdog_minutes, "python -m mjx_biped.online"))
     seconds = time.perf_counter() - t_start
     table = finish(rd.path, config, done.state, settings, done.step)
     return Result(run_dir=rd.path, config=config, robots=done.state, table=table, seconds=seconds,
