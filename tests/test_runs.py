@@ -322,3 +322,20 @@ def test_runs_check_their_destination_before_compiling(tmp_path, monkeypatch, ki
 def test_a_watchdog_of_zero_minutes_is_none():
     assert loop.watchdog(0.0, "x") is None
     assert loop.watchdog(1.5, "x") == loop.Watchdog(seconds=90.0, what="x")
+
+
+def test_resuming_a_finished_offline_run_changes_nothing_and_a_lost_summary_comes_back_equal(tmp_path, capsys):
+    from mjx_biped.cli import anneal
+
+    args = ["--run-dir", str(tmp_path / "r"), "--chains", "4", "--epochs", "10", "--chunk-epochs", "5", "-K", "10",
+            "--hidden", "4", "--no-progress"]
+    assert anneal.main(args) == 0
+    files = {p: p.read_bytes() for p in (tmp_path / "r").rglob("*") if p.is_file()}
+    capsys.readouterr()
+    assert anneal.main([*args, "--resume", "--chunk-epochs", "2"]) == 0
+    assert "nothing was run or changed" in capsys.readouterr().out
+    assert {p: p.read_bytes() for p in (tmp_path / "r").rglob("*") if p.is_file()} == files
+    summary = tmp_path / "r" / "summary.csv"
+    summary.unlink()  # killed after the last checkpoint, before the summary
+    assert anneal.main([*args, "--resume"]) == 0
+    assert summary.read_bytes() == files[summary]

@@ -127,6 +127,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"python -m mjx_biped.anneal: error: {err}", file=sys.stderr)
         return 2
     print(summary_table(result))
+    if ns.resume and result.epochs_run == 0:
+        print(f"the run was already at epoch {result.config.epochs} with its summary written: nothing was run "
+              "or changed")
     return 0
 
 

@@ -11,6 +11,7 @@ the result: a resumed run ends bit-identical to an uninterrupted one.
 
 from __future__ import annotations
 
+import csv
 import math
 import pathlib
 import time
@@ -165,6 +166,17 @@ def metric_rows(info: sa.EpochInfo, first_epoch: int) -> Iterator[list]:
                    int(info.accepted[e, 0, c]), int(info.worse[e, 0, c]), int(info.worse_accepted[e, 0, c])]
 
 
+def last_epoch_info(path: pathlib.Path, epoch: int) -> sa.EpochInfo:
+    """Epoch ``epoch``'s telemetry of every chain, read back from ``metrics.csv`` (``[C]`` leaves), for a
+    resumed run that runs no chunk: its summary then equals the one the uninterrupted run wrote."""
+    with open(path, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if int(r["epoch"]) == epoch]
+    col = lambda name, dtype: np.array([r[name] for r in rows], dtype)
+    return sa.EpochInfo(temperature=col("temperature", np.float32), energy=col("energy", np.float32),
+                        best_energy=col("best_energy", np.float32), accepted=col("accepted", np.int32),
+                        worse=col("worse", np.int32), worse_accepted=col("worse_accepted", np.int32))
+
+
 def chunk_runner(runner: sa.Runner, settings: sa.Settings) -> Callable[[sa.ChainState, int], tuple]:
     """``loop.run``'s ``run_chunk``: n epochs, the telemetry ``[n, S, C]`` copied to the host."""
     def run_chunk(state: sa.ChainState, n: int) -> tuple[sa.ChainState, sa.EpochInfo]:
@@ -274,10 +286,13 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
     rd.check(resume, overwrite)  # before any compile
     runner, report_fn = make_engine(config)
     settings, state = start(config, runner)
+    finished = False  # resuming a run that has written its summary at --epochs: nothing to run or write
     if resume:
         with rd.checkpoints(create=False) as ckpt:
             state = ckpt.restore(abstract_state(config, runner))
-        rd.resume(config, _epoch_of(state), config.epochs, "epoch", "--epochs")
+        finished = _epoch_of(state) == config.epochs and (rd / "summary.csv").is_file()
+        if not finished:
+            rd.resume(config, _epoch_of(state), config.epochs, "epoch", "--epochs")
     else:
         rd.create(config, overwrite)
     first = _epoch_of(state)
@@ -296,12 +311,12 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
     seconds = time.perf_counter() - t_start
     state, info = done.state, done.outputs
     report = jax.tree.map(lambda x: np.asarray(x)[0], batch_report(report_fn)(state.best_params, settings.task))
-    last = (jax.tree.map(lambda x: x[-1, 0], info) if info is not None
-            else sa.EpochInfo(**{f: np.zeros(config.chains) for f in sa.EpochInfo._fields}))
-    _write_summary(rd / "summary.csv", state, report, last)
+    last = jax.tree.map(lambda x: x[-1, 0], info) if info is not None else last_epoch_info(rd / "metrics.csv", first)
     t0 = float(np.asarray(settings.schedule.t0)[0])
-    plots.training_curves(rd / "metrics.csv", rd / "curves.png",
-                          title=f"{config.chains} chains, {'greedy (T = 0)' if config.greedy else f'T0 = {t0:.4g}'}")
+    if not finished:
+        _write_summary(rd / "summary.csv", state, report, last)
+        plots.training_curves(rd / "metrics.csv", rd / "curves.png",
+                              title=f"{config.chains} chains, {'greedy (T = 0)' if config.greedy else f'T0 = {t0:.4g}'}")
     return Result(run_dir=rd.path, config=config, state=state, report=report, last_info=last, seconds=seconds,
                   epochs_run=config.epochs - first, t0=t0, swaps=tuple(map(int, swaps)),
                   polishes=int(polishes[0]))
