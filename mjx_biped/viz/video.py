@@ -28,6 +28,7 @@ import os
 import pathlib
 import sys
 import time
+import zipfile
 from typing import NamedTuple
 
 
@@ -90,10 +91,10 @@ def load_trajectory(run_dir: str | pathlib.Path) -> dict[str, np.ndarray]:
             if missing:
                 raise VideoError(f"{path} lacks {', '.join(missing)}")
             t = {k: f[k] for k in (*KEYS, *OPTIONAL_KEYS) if k in f}
-    except (OSError, ValueError) as err:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:  # truncated, empty, not an npz
         if isinstance(err, VideoError):
             raise
-        raise VideoError(f"cannot read {path}: {err}") from None
+        raise VideoError(f"cannot read {path}: {err or type(err).__name__}") from None
     n_t, n_r = t["cycle"].shape[:2] if t["cycle"].ndim == 2 else (0, 0)
     if n_t == 0 or t["root"].shape != (n_t, n_r, 7) or t["joints"].shape != (n_t, n_r, len(model.JOINT_NAMES)) \
             or t["status"].shape != (n_t, n_r) or t["group"].shape != (n_r,):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
+import zipfile
 from typing import NamedTuple
 
 import jax
@@ -40,9 +41,16 @@ def load_pairs(run_dir: str | pathlib.Path) -> tuple[np.ndarray, np.ndarray]:
     path = pathlib.Path(run_dir) / "buffer.npz"
     if not path.is_file():
         raise ConfigError(f"{path} not found: retraining needs a finished online run")
-    buf = np.load(path)
-    x = np.concatenate([b[:k] for b, k in zip(buf["x"], buf["kept"])])
-    y = np.concatenate([b[:k] for b, k in zip(buf["y"], buf["kept"])])
+    try:
+        with np.load(path) as buf:
+            xs, ys, kept = buf["x"], buf["y"], buf["kept"]
+        x = np.concatenate([b[:k] for b, k in zip(xs, kept)])
+        y = np.concatenate([b[:k] for b, k in zip(ys, kept)])
+    except (OSError, ValueError, EOFError, KeyError, TypeError, zipfile.BadZipFile) as err:
+        raise ConfigError(f"{path} is not an Algorithm 4 buffer of this version (x, y, kept): "
+                          f"{err or type(err).__name__}") from None
+    if x.ndim != 2 or y.ndim != 2 or len(x) != len(y):
+        raise ConfigError(f"{path} holds pairs of shapes {x.shape} and {y.shape}: not an Algorithm 4 buffer")
     if len(x) == 0:
         raise ConfigError(f"{path} holds no pairs: no target was ever learned in that run")
     return x, y
