@@ -339,3 +339,15 @@ def test_resuming_a_finished_offline_run_changes_nothing_and_a_lost_summary_come
     summary.unlink()  # killed after the last checkpoint, before the summary
     assert anneal.main([*args, "--resume"]) == 0
     assert summary.read_bytes() == files[summary]
+
+
+@pytest.mark.parametrize("argv", [["anneal", "--chains", "100000000"], ["anneal", "--chains", "2", "--hidden", "100000000"],
+                                  ["online", "--chains", "10000000"]])
+def test_a_run_that_cannot_fit_is_refused_before_anything_is_allocated(tmp_path, capsys, argv):
+    from mjx_biped.cli import anneal, online
+
+    main = {"anneal": anneal.main, "online": online.main}[argv[0]]
+    assert main([*argv[1:], "--run-dir", str(tmp_path / "r"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "GiB available" in err and "needs about" in err
+    assert not (tmp_path / "r").exists()

@@ -24,7 +24,7 @@ import numpy as np
 from mjx_biped.engine import exchange, sa
 from mjx_biped.engine.keys import INIT_TAG, PILOT_TAG, chain_keys
 from mjx_biped.engine.mlp import MLP
-from mjx_biped.runs import loop, rundir
+from mjx_biped.runs import loop, resources, rundir
 from mjx_biped.runs.checkpoint import CheckpointError, Checkpoints
 from mjx_biped.runs.rundir import ConfigError
 from mjx_biped.tasks.offline import objective
@@ -285,6 +285,8 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
     rd = run_directory(run_dir)
     rd.check(resume, overwrite)  # before any compile
     runner, report_fn = make_engine(config)
+    resources.check(resources.nbytes(abstract_state(config, runner)), f"{config.chains:,} chains of "
+                    f"{config.task.mlp.n_params:,} parameters", "use fewer --chains or a smaller --hidden")
     settings, state = start(config, runner)
     finished = False  # resuming a run that has written its summary at --epochs: nothing to run or write
     if resume:

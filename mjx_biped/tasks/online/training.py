@@ -27,7 +27,7 @@ import numpy as np
 
 from mjx_biped.engine import sa
 from mjx_biped.engine.keys import chain_keys
-from mjx_biped.runs import loop, rundir
+from mjx_biped.runs import loop, resources, rundir
 from mjx_biped.runs.fields import ConfigError
 from mjx_biped.tasks.online import env, task
 from mjx_biped.tasks.online.config import DT, OnlineConfig
@@ -46,6 +46,15 @@ class Result(NamedTuple):
 def init_robots(config: OnlineConfig, online: env.Online, settings: task.Settings) -> env.Robot:
     keys = chain_keys(config.seed, 1, settings.delta_c.shape[0])[0]
     return online.init(keys, settings)
+
+
+def _check_memory(config: OnlineConfig, online: env.Online) -> None:
+    """Refuses a batch that cannot fit, from one robot per group (``--chains`` times that state and settings)."""
+    one = dataclasses.replace(config, chains=1)
+    settings = one.settings()
+    per_robot = resources.nbytes((jax.eval_shape(lambda: init_robots(one, online, settings)), settings))
+    resources.check(per_robot * config.chains, f"{config.chains * len(config.groups()):,} robots",
+                    "use fewer --chains")
 
 
 def run_directory(run_dir: str | pathlib.Path) -> rundir.RunDir:
@@ -109,6 +118,7 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
             raise ConfigError(f"{rd.path} was made with --physics {made}; it cannot resume with {config.physics} "
                               f"(the physics state differs)")
     online = env.make(config.controller)
+    _check_memory(config, online)
     settings = config.settings()
     if resume:
         robots, cycle = restore(rd.path, config, online, settings)
