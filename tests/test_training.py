@@ -228,10 +228,15 @@ def test_resume_of_a_corrupt_checkpoint(capsys, tmp_path):
     for f in (tmp_path / "checkpoints" / "5").rglob("*"):
         if f.is_file() and f.stat().st_size > 0:
             f.write_bytes(b"\0garbage" * 8)
-    with pytest.raises(CheckpointError):
-        training.load_controllers(tmp_path)
+    with pytest.raises(CheckpointError, match="checkpoint 5 .* is unreadable"):
+        training.load_controllers(tmp_path, step=5)  # asked for by step: no fallback
+    with pytest.warns(UserWarning, match="checkpoint 5 .* unreadable: using checkpoint 0"):
+        assert training.load_controllers(tmp_path).epoch == 0  # the newest intact one
+    for f in (tmp_path / "checkpoints" / "0").rglob("*"):
+        if f.is_file() and f.stat().st_size > 0:
+            f.write_bytes(b"\0garbage" * 8)
     code, err = run_cli(capsys, "--run-dir", str(tmp_path), "--resume", "--epochs", "10")
-    assert code == 2 and "unreadable" in err and len(err.splitlines()) == 1
+    assert code == 2 and "unreadable" in err and "no earlier checkpoint is intact" in err and len(err.splitlines()) == 1
 
 
 def test_cli_process_exit_code_and_no_traceback(tmp_path):
