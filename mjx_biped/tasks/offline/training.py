@@ -285,13 +285,14 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
     rd = run_directory(run_dir)
     rd.check(resume, overwrite)  # before any compile
     runner, report_fn = make_engine(config)
-    resources.check(resources.nbytes(abstract_state(config, runner)), f"{config.chains:,} chains of "
+    abstract = abstract_state(config, runner)  # shapes only: nothing allocated yet
+    resources.check(resources.nbytes(abstract), f"{config.chains:,} chains of "
                     f"{config.task.mlp.n_params:,} parameters", "use fewer --chains or a smaller --hidden")
     settings, state = start(config, runner)
     finished = False  # resuming a run that has written its summary at --epochs: nothing to run or write
     if resume:
         with rd.checkpoints(create=False) as ckpt:
-            state = ckpt.restore(abstract_state(config, runner))
+            state = ckpt.restore(abstract)
         finished = _epoch_of(state) == config.epochs and (rd / "summary.csv").is_file()
         if not finished:
             rd.resume(config, _epoch_of(state), config.epochs, "epoch", "--epochs")
