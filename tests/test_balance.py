@@ -6,6 +6,7 @@ chunk length serve every test, so the loop compiles once.
 """
 
 import dataclasses
+import pathlib
 import shutil
 
 import jax
@@ -167,6 +168,35 @@ def test_resume_after_a_stop_between_checkpoints_rewrites_the_later_records(tmp_
     for k in a.files:
         np.testing.assert_array_equal(a[k], b[k])
     assert (run_dir / "summary.csv").read_text() == (full_run.run_dir / "summary.csv").read_text()
+
+
+def _files(run_dir):
+    return {p.relative_to(run_dir): p.read_bytes() for p in sorted(run_dir.rglob("*")) if p.is_file()}
+
+
+def test_resuming_a_finished_run_changes_nothing_and_a_lost_summary_comes_back_equal(tmp_path, full_run, capsys):
+    run_dir = tmp_path / "r"
+    shutil.copytree(full_run.run_dir, run_dir)
+    before = _files(run_dir)
+    assert online_cli.main(["--run-dir", str(run_dir), "--resume", "--no-progress"]) == 0
+    assert "nothing was run or changed" in capsys.readouterr().out
+    assert _files(run_dir) == before  # byte for byte, config.json and checkpoints included
+    (run_dir / "summary.csv").unlink()  # killed after the last checkpoint, before the summary
+    resumed = training.run(CONFIG, run_dir, resume=True, progress=False)
+    assert resumed.cycles_run == 0 and not resumed.finished
+    assert (run_dir / "summary.csv").read_bytes() == before[pathlib.Path("summary.csv")]
+
+
+def test_resume_without_the_records_is_one_line_and_changes_nothing(tmp_path, full_run, capsys):
+    run_dir = tmp_path / "r"
+    shutil.copytree(full_run.run_dir, run_dir)
+    shutil.rmtree(run_dir / "checkpoints" / str(2 * CHUNK))
+    shutil.rmtree(run_dir / "records")
+    before = _files(run_dir)
+    assert online_cli.main(["--run-dir", str(run_dir), "--resume", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "records is missing: cannot resume" in err
+    assert _files(run_dir) == before
 
 
 def test_run_directory_has_the_figures_and_table(full_run):

@@ -254,10 +254,11 @@ def test_a_chunk_rule_of_zero_ends_the_run():
 def test_a_damaged_config_json_is_one_error(tmp_path, text, message):
     from mjx_biped.tasks.offline.config import RunConfig
 
-    (tmp_path / "config.json").write_text(text)
+    tagged = lambda text: text.replace("{", '{"format": "RunConfig/1", ', 1) if len(text) > 1 else text
+    (tmp_path / "config.json").write_text(tagged(text))
     with pytest.raises(ConfigError, match=message):
         rundir.load_config(tmp_path, RunConfig)
-    (tmp_path / "config.json").write_text('{"t_reheat": null, "t0": 5}')
+    (tmp_path / "config.json").write_text(tagged('{"t_reheat": null, "t0": 5}'))
     assert rundir.load_config(tmp_path, RunConfig).t_reheat is None  # None where the field is optional
 
 

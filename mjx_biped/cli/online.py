@@ -60,6 +60,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"python -m mjx_biped.online: error: {err}", file=sys.stderr)
         return 2
     print(format_table(result.table))
+    if result.finished:
+        print("the run had finished with its summary written: nothing was run or changed")
+        return 0
     print(f"{result.cycles_run} cycles ({result.cycles_run * DT:.1f} s simulated) in {result.seconds:.1f} s; "
           f"Δc = {result.config.delta_c:g} rad/cycle = {result.config.delta_c / DT:g} rad/s; "
           f"run directory {result.run_dir}")

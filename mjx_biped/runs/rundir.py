@@ -26,7 +26,7 @@ from typing import Callable, Iterable, Protocol, Sequence
 
 import numpy as np
 
-from mjx_biped.runs import fields
+from mjx_biped.runs import fields, formats
 from mjx_biped.runs.checkpoint import Checkpoints
 from mjx_biped.runs.fields import ConfigError
 
@@ -36,17 +36,22 @@ class JsonConfig:
 
     ``from_json`` checks what it reads: an object, no unknown keys, and each
     value of its field's kind (tuple fields come back as tuples), so a damaged
-    or hand-edited ``config.json`` is one ``ConfigError`` naming the key.
+    or hand-edited ``config.json`` is one ``ConfigError`` naming the key; its
+    ``format`` tag (``runs.formats``: the class name and ``VERSION``) must match.
     """
 
+    VERSION: typing.ClassVar[int] = 1  # of the run directory's layout: raise it when that changes
+
     def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), indent=2)
+        return json.dumps({formats.KEY: formats.tag(type(self).__name__, self.VERSION), **dataclasses.asdict(self)},
+                          indent=2)
 
     @classmethod
     def from_json(cls, text: str):
         d = json.loads(text)
         if not isinstance(d, dict):
             raise ConfigError(f"config.json holds a JSON {type(d).__name__}, not an object of {cls.__name__} fields")
+        formats.check(d.pop(formats.KEY, None), cls.__name__, "config.json", cls.VERSION)
         types = typing.get_type_hints(cls)
         unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
@@ -111,7 +116,7 @@ def load_config(run_dir: pathlib.Path, cls):
         raise ConfigError(f"{run_dir} is not a run directory (no config.json): nothing to resume")
     try:
         return cls.from_json(path.read_text())
-    except (json.JSONDecodeError, TypeError, KeyError) as err:
+    except (json.JSONDecodeError, UnicodeDecodeError, TypeError, KeyError) as err:
         raise ConfigError(f"{path} is unreadable: {err}") from None
 
 
@@ -206,7 +211,7 @@ class CsvLog:
             if not rows or tuple(rows[0]) != self.header:
                 raise ValueError("its header is not " + ",".join(self.header))
             kept = [r for r in rows[1:] if int(r[0]) <= step]
-        except (OSError, ValueError, IndexError) as err:
+        except (*formats.DAMAGED, IndexError) as err:
             raise ConfigError(f"{self.path} is missing or damaged ({err}): cannot resume") from None
         return lambda: write_csv(self.path, self.header, kept)
 
@@ -228,12 +233,26 @@ class NpzLog:
         atomic_write(self.directory / f"{step:09d}.npz", lambda tmp: np.savez(tmp, **arrays))
 
     def read(self) -> dict[str, np.ndarray]:
-        """Every field's chunks concatenated along the first axis (``{}`` for no chunks)."""
-        parts = [dict(np.load(p)) for p in self.parts()]
-        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else {}
+        """Every field's chunks concatenated along the first axis (``{}`` for no chunks); a damaged
+        chunk or chunks that do not fit together: ``ConfigError`` naming the file."""
+        parts = []
+        for p in self.parts():
+            try:
+                with np.load(p) as z:
+                    parts.append({k: z[k] for k in z.files})
+            except formats.DAMAGED as err:
+                raise ConfigError(f"{p} is damaged ({err or type(err).__name__}); remove it and resume "
+                                  "from an earlier checkpoint") from None
+        try:
+            return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else {}
+        except (KeyError, ValueError) as err:
+            raise ConfigError(f"the chunks in {self.directory} do not fit together ({err})") from None
 
     def rewind(self, step: int) -> Callable[[], None]:
-        """The chunks that start before ``step`` stay (later ones were written after the checkpoint)."""
+        """The chunks that start before ``step`` stay (later ones were written after the checkpoint);
+        a missing directory is a ``ConfigError``."""
+        if not self.directory.is_dir():
+            raise ConfigError(f"{self.directory} is missing: cannot resume (the run's records are gone)")
         late = [p for p in self.parts() if int(p.stem) >= step]
 
         def drop() -> None:

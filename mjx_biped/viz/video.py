@@ -28,7 +28,6 @@ import os
 import pathlib
 import sys
 import time
-import zipfile
 from typing import NamedTuple
 
 
@@ -53,6 +52,8 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mjx_biped.robot import model  # noqa: E402
+from mjx_biped.runs import formats  # noqa: E402
+from mjx_biped.runs.fields import ConfigError  # noqa: E402
 from mjx_biped.tasks.online.verdict import Verdict  # noqa: E402
 
 MAX_SECONDS = 20.0  # default cap on the video's length when ``every`` is not given
@@ -87,11 +88,15 @@ def load_trajectory(run_dir: str | pathlib.Path) -> dict[str, np.ndarray]:
         raise VideoError(f"{path} does not exist (an online run writes it when it finishes)")
     try:
         with np.load(path) as f:
+            try:
+                formats.check(f[formats.KEY][()] if formats.KEY in f else None, "trajectory", path)
+            except ConfigError as err:
+                raise VideoError(str(err)) from None
             missing = [k for k in KEYS if k not in f]
             if missing:
                 raise VideoError(f"{path} lacks {', '.join(missing)}")
             t = {k: f[k] for k in (*KEYS, *OPTIONAL_KEYS) if k in f}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:  # truncated, empty, not an npz
+    except formats.DAMAGED as err:  # truncated, empty, not an npz
         if isinstance(err, VideoError):
             raise
         raise VideoError(f"cannot read {path}: {err or type(err).__name__}") from None

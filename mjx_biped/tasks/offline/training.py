@@ -317,9 +317,9 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
     last = jax.tree.map(lambda x: x[-1, 0], info) if info is not None else last_epoch_info(rd / "metrics.csv", first)
     t0 = float(np.asarray(settings.schedule.t0)[0])
     if not finished:
-        _write_summary(rd / "summary.csv", state, report, last)
         plots.training_curves(rd / "metrics.csv", rd / "curves.png",
                               title=f"{config.chains} chains, {'greedy (T = 0)' if config.greedy else f'T0 = {t0:.4g}'}")
+        _write_summary(rd / "summary.csv", state, report, last)  # last: it marks a finished run
     return Result(run_dir=rd.path, config=config, state=state, report=report, last_info=last, seconds=seconds,
                   epochs_run=config.epochs - first, t0=t0, swaps=tuple(map(int, swaps)),
                   polishes=int(polishes[0]))

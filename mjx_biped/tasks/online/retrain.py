@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
-import zipfile
 from typing import NamedTuple
 
 import jax
@@ -23,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from mjx_biped.runs import formats
 from mjx_biped.tasks.offline.training import ConfigError
 from mjx_biped.tasks.online import env, task, training
 
@@ -43,10 +43,11 @@ def load_pairs(run_dir: str | pathlib.Path) -> tuple[np.ndarray, np.ndarray]:
         raise ConfigError(f"{path} not found: retraining needs a finished online run")
     try:
         with np.load(path) as buf:
+            formats.check(buf[formats.KEY][()] if formats.KEY in buf else None, "buffer", path)
             xs, ys, kept = buf["x"], buf["y"], buf["kept"]
         x = np.concatenate([b[:k] for b, k in zip(xs, kept)])
         y = np.concatenate([b[:k] for b, k in zip(ys, kept)])
-    except (OSError, ValueError, EOFError, KeyError, TypeError, zipfile.BadZipFile) as err:
+    except formats.DAMAGED as err:
         raise ConfigError(f"{path} is not an Algorithm 4 buffer of this version (x, y, kept): "
                           f"{err or type(err).__name__}") from None
     if x.ndim != 2 or y.ndim != 2 or len(x) != len(y):

@@ -27,7 +27,7 @@ import numpy as np
 
 from mjx_biped.engine import sa
 from mjx_biped.engine.keys import chain_keys
-from mjx_biped.runs import loop, resources, rundir
+from mjx_biped.runs import formats, loop, resources, rundir
 from mjx_biped.runs.fields import ConfigError
 from mjx_biped.tasks.online import env, task
 from mjx_biped.tasks.online.config import DT, OnlineConfig
@@ -41,6 +41,7 @@ class Result(NamedTuple):
     table: list[dict]  # the closing table, one dict per group
     seconds: float
     cycles_run: int
+    finished: bool = False  # a resume found the run finished: nothing was run or written
 
 
 def init_robots(config: OnlineConfig, online: env.Online, settings: task.Settings) -> env.Robot:
@@ -99,6 +100,11 @@ def _decided(robots: env.Robot) -> bool:
     return not (np.asarray(robots.status) == task.Verdict.RUNNING).any()
 
 
+def _summarised(run_dir: pathlib.Path) -> bool:
+    """``finish`` has run to its end (it writes ``summary.csv`` last)."""
+    return (run_dir / "summary.csv").is_file()
+
+
 def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False, overwrite: bool = False,
         progress: bool = True, params: jax.Array | None = None) -> Result:
     """Runs (or resumes) online training into ``run_dir``; see the module docstring for its files.
@@ -122,6 +128,10 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
     settings = config.settings()
     if resume:
         robots, cycle = restore(rd.path, config, online, settings)
+        if (cycle >= config.max_cycles or _decided(robots)) and _summarised(rd.path):
+            # A finished run: nothing to run or write (its files stay byte for byte as they are).
+            return Result(run_dir=rd.path, config=config, robots=robots, seconds=0.0, cycles_run=0,
+                          table=closing_table(config, robots, cycle), finished=True)
         rd.resume(config, cycle, config.max_cycles, "cycle", "--max-cycles")
     else:
         rd.create(config, overwrite)
@@ -186,7 +196,8 @@ def closing_table(config: OnlineConfig, robots: env.Robot, cycles: int) -> list[
 
 def finish(run_dir: pathlib.Path, config: OnlineConfig, robots: env.Robot, settings: task.Settings,
            cycles: int) -> list[dict]:
-    """Writes summary.csv, groups.csv, trajectory.npz, buffer.npz and the figures; returns the closing table."""
+    """Writes groups.csv, buffer.npz, trajectory.npz, the figures and, last, summary.csv; returns the closing
+    table."""
     r = jax.tree.map(np.asarray, robots._replace(data=None, chain=robots.chain._replace(key=None)))
     names = [g[0] for g in config.groups() for _ in range(config.chains)]
     rows = []
@@ -196,17 +207,17 @@ def finish(run_dir: pathlib.Path, config: OnlineConfig, robots: env.Robot, setti
                      int(r.chain.epoch[i]), f"{r.worst_excursion[i]:.5f}",
                      int(r.target[i]) + int(r.learned[i]), int(min(r.buffer.count[i], r.buffer.x.shape[1])),
                      f"{sa.acceptance_rate(r.chain.worse_accepted[i], r.chain.worse[i]):.3f}"])
-    rundir.write_csv(run_dir / "summary.csv", SUMMARY_FIELDS, rows)
     table = closing_table(config, robots, cycles)
     rundir.write_csv(run_dir / "groups.csv", list(table[0]), [list(t.values()) for t in table])
     kept = np.minimum(r.buffer.count, r.buffer.x.shape[1])
-    rundir.atomic_write(run_dir / "buffer.npz", lambda tmp: np.savez(tmp, x=r.buffer.x, y=r.buffer.y, kept=kept,
-                                                                      group=np.array(names)))
+    rundir.atomic_write(run_dir / "buffer.npz", lambda tmp: np.savez(
+        tmp, format=formats.tag("buffer"), x=r.buffer.x, y=r.buffer.y, kept=kept, group=np.array(names)))
     records = read_records(run_dir)
     if records:
         rundir.atomic_write(run_dir / "trajectory.npz", lambda tmp: np.savez_compressed(
-            tmp, group=np.array(names), dt=DT, **records))
+            tmp, format=formats.tag("trajectory"), group=np.array(names), dt=DT, **records))
         plots.online_figures(records, names, run_dir, delta_c=config.delta_c)
+    rundir.write_csv(run_dir / "summary.csv", SUMMARY_FIELDS, rows)  # last: it marks a finished run
     return table
 
 
