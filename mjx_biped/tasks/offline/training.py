@@ -12,6 +12,7 @@ the result: a resumed run ends bit-identical to an uninterrupted one.
 from __future__ import annotations
 
 import csv
+import functools
 import math
 import pathlib
 import time
@@ -60,9 +61,15 @@ def make_engine(config: RunConfig) -> tuple[sa.Runner, Callable[..., objective.R
     """The compiled settings × chains runner of ``config`` and the task's report function.
 
     One-parameter proposals on a one-hidden-layer network take the rank-1 path.
+    Built once per task and engine, so a second run in the same process (a
+    resume, another seed, more chains of a compiled shape) compiles nothing again.
     """
-    problem = objective.make(config.task)
-    engine = config.engine
+    return _engine(config.task, config.engine)
+
+
+@functools.cache
+def _engine(task: objective.Task, engine: sa.Config) -> tuple[sa.Runner, Callable[..., objective.Report]]:
+    problem = objective.make(task)
     fast = problem.incremental if engine.proposal_size == 1 else None
     return sa.make_runner(sa.make_kernel(engine, problem.energy, fast)), problem.report
 
@@ -131,9 +138,15 @@ def make_exchange(config: RunConfig) -> Callable[..., tuple[sa.ChainState, jax.A
     """The compiled swap round of ``config``'s ladders, or None without exchange."""
     if not config.exchange_every:
         return None
-    return jax.jit(lambda st, se: exchange.exchange_round(st, se, config.ladder_rungs, config.exchange_every))
+    return _exchange_round(config.ladder_rungs, config.exchange_every)
 
 
+@functools.cache
+def _exchange_round(rungs: int, every: int) -> Callable[..., tuple[sa.ChainState, jax.Array, jax.Array]]:
+    return jax.jit(lambda st, se: exchange.exchange_round(st, se, rungs, every))
+
+
+@functools.cache
 def batch_report(report_fn: Callable[..., objective.Report]) -> Callable[..., objective.Report]:
     """``report_fn`` compiled over settings × chains: ``(params [S, C, P], weights [S]) -> Report [S, C]``."""
     return jax.jit(jax.vmap(jax.vmap(report_fn, (0, None)), (0, 0)))
@@ -213,7 +226,7 @@ def polish_rounds(config: RunConfig, counts: np.ndarray | None = None):
     or None without; ``counts`` (``[1]``) accumulates the polish rounds run."""
     if not config.polish_every:
         return None
-    polish = sa.make_polish(objective.make(config.task).energy, config.polish_steps, config.polish_lr)
+    polish = _polish(config.task, config.polish_steps, config.polish_lr)
 
     def after_chunk(state: sa.ChainState, epoch: int, settings: sa.Settings) -> sa.ChainState:
         if epoch % config.polish_every:
@@ -222,6 +235,11 @@ def polish_rounds(config: RunConfig, counts: np.ndarray | None = None):
             counts[0] += 1
         return polish(state, settings)
     return after_chunk
+
+
+@functools.cache
+def _polish(task: objective.Task, steps: int, learning_rate: float):
+    return sa.make_polish(objective.make(task).energy, steps, learning_rate)
 
 
 def between_chunks(config: RunConfig, settings: sa.Settings, swaps: np.ndarray | None = None,
