@@ -47,20 +47,21 @@ class JsonConfig:
                           indent=2)
 
     @classmethod
-    def from_json(cls, text: str):
+    def from_json(cls, text: str, source: object = "config.json"):
+        """The config ``text`` holds; messages name ``source`` (the file)."""
         d = json.loads(text)
         if not isinstance(d, dict):
-            raise ConfigError(f"config.json holds a JSON {type(d).__name__}, not an object of {cls.__name__} fields")
-        formats.check(d.pop(formats.KEY, None), cls.__name__, "config.json", cls.VERSION)
+            raise ConfigError(f"{source} holds a JSON {type(d).__name__}, not an object of {cls.__name__} fields")
+        formats.check(d.pop(formats.KEY, None), cls.__name__, source, cls.VERSION)
         types = typing.get_type_hints(cls)
         unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
-            raise ConfigError(f"config.json has unknown keys {sorted(unknown)}")
+            raise ConfigError(f"{source} has unknown keys {sorted(unknown)}")
         for name, value in d.items():
             tp = types[name]
             kind = fields.kind(tp)
             if not (_of_kind(value, kind) or value is None and type(None) in typing.get_args(tp)):
-                raise ConfigError(f"config.json: {name} = {json.dumps(value)} is not a {kind}")
+                raise ConfigError(f"{source}: {name} = {json.dumps(value)} is not a {kind}")
             if kind in ("pair", "widths"):
                 d[name] = tuple(value)
         return cls(**d)
@@ -115,7 +116,7 @@ def load_config(run_dir: pathlib.Path, cls):
     if not path.is_file():
         raise ConfigError(f"{run_dir} is not a run directory (no config.json): nothing to resume")
     try:
-        return cls.from_json(path.read_text())
+        return cls.from_json(path.read_text(), path)
     except (json.JSONDecodeError, UnicodeDecodeError, TypeError, KeyError) as err:
         raise ConfigError(f"{path} is unreadable: {err}") from None
 
