@@ -9,7 +9,7 @@ import sys
 
 from mjx_biped.cli.args import Parser
 from mjx_biped.sweep.execute import run
-from mjx_biped.sweep.grouping import plan, proposals
+from mjx_biped.sweep.grouping import plan, work
 from mjx_biped.sweep.spec import Sweep, SweepError, load, show
 from mjx_biped.tasks.offline import training
 
@@ -19,15 +19,18 @@ PROG = "python -m mjx_biped.sweep"
 def parser() -> argparse.ArgumentParser:
     p = Parser(
         prog=PROG,
-        description="Run a hyperparameter sweep of offline simulated-annealing training (Algorithm 2 on the "
-                    "Section 4.1 leg raise) described by a TOML file: settings x seeds run vmapped, packed into as "
-                    "few compiled programs as their static shapes allow. Writes summary.csv, curves.npz, figures "
-                    "and REPORT.md into the sweep's directory. A stopped sweep resumes where it stopped (finished "
-                    "groups are kept); a finished one does nothing.",
+        description="Run a hyperparameter sweep described by a TOML file: of offline simulated-annealing training "
+                    "(Algorithm 2 on the Section 4.1 leg raise; task = \"offline\") or of online training in physics "
+                    "(Algorithms 3-5; task = \"online\": each setting is one condition of tilt and added mass, "
+                    "'chains' robots). Settings x seeds run vmapped, packed into as few compiled programs as their "
+                    "static shapes allow. Writes summary.csv, figures and REPORT.md (offline: curves.npz; online: "
+                    "traces.npz, envelope.png, com_traces.png) into the sweep's directory. A stopped sweep resumes "
+                    "where it stopped (finished groups are kept); a finished one does nothing.",
         epilog="File keys: task, out, baseline, heatmap, thresholds, group_chains, description, [grid] (lists of "
                "values), [[setting]] (label + fields), and any RunConfig field (t0, delta_t, temp_var, delta_epoch, "
                "t_reheat, limits_w, limits_v, k, alpha, beta, greedy, block, hidden, chains = seeds per setting, "
-               "epochs, seed, target_energy, ...). See sweeps/*.toml and the docstring of mjx_biped.sweep.spec. "
+               "epochs, seed, target_energy, ...) or OnlineConfig field (motion, tilt_deg, added_mass, delta_c, delta_e, "
+               "ankle_gain, ankle_deadband, max_epochs, physics, max_cycles, ...). See sweeps/*.toml and the docstring of mjx_biped.sweep.spec. "
                "Bad input prints one line and exits with code 2, writing nothing.")
     p.add_argument("file", type=pathlib.Path, help="the sweep file, e.g. sweeps/schedules.toml")
     p.add_argument("--out", type=pathlib.Path, default=None, help="sweep directory (default: the file's 'out')")
@@ -37,14 +40,22 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _shape(sweep: Sweep, g) -> str:
+    """A group's static shape in words."""
+    s = g.static
+    if sweep.task == "online":
+        return (f"{s.motion}, {s.physics}, robots per setting {s.chains}, max cycles {s.max_cycles}, K {s.k}, "
+                f"hidden {show(s.hidden)}")
+    return f"chains {s.chains}, epochs {s.epochs}, K {s.k}, hidden {show(s.hidden)}, block {show(s.block)}"
+
+
 def plan_text(sweep: Sweep) -> str:
     groups = plan(sweep)
-    lines = [f"sweep {sweep.name} -> {sweep.out}: {len(sweep.configs)} settings, {len(groups)} groups, "
-             f"{sum(proposals(sweep, g) for g in groups):,} proposals"]
+    unit = {"offline": "proposals", "online": "robot-cycles at most"}[sweep.task]
+    lines = [f"{sweep.task} sweep {sweep.name} -> {sweep.out}: {len(sweep.configs)} settings, {len(groups)} groups, "
+             f"{sum(work(sweep, g) for g in groups):,} {unit}"]
     for n, g in enumerate(groups, 1):
-        lines.append(f"group {n} ({g.id}): chains {g.static.chains}, epochs {g.static.epochs}, K {g.static.k}, "
-                     f"hidden {show(g.static.hidden)}, block {show(g.static.block)}: "
-                     + "; ".join(sweep.labels[i] for i in g.members))
+        lines.append(f"group {n} ({g.id}): {_shape(sweep, g)}: " + "; ".join(sweep.labels[i] for i in g.members))
     return "\n".join(lines)
 
 

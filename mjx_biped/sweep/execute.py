@@ -2,7 +2,9 @@
 
 Groups run one after another (``grouping.plan``); each finished group is
 saved in ``groups/`` (``cache``), so a stopped sweep resumes where it stopped,
-and a finished one whose ``done.json`` is current does nothing.
+and a finished one whose ``done.json`` is current does nothing.  Offline
+groups run here (``run_group``), online ones in ``online.run_group``; their
+outputs come from ``report`` and ``online_report``.
 """
 
 from __future__ import annotations
@@ -15,9 +17,8 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 from mjx_biped.runs import loop
-from mjx_biped.sweep import cache
-from mjx_biped.sweep.grouping import Group, plan, proposals, run_configs
-from mjx_biped.sweep.report import OUTPUTS, write_outputs
+from mjx_biped.sweep import cache, online, online_report, report
+from mjx_biped.sweep.grouping import UNITS, Group, plan, run_configs, work
 from mjx_biped.sweep.spec import Sweep
 from mjx_biped.tasks.offline import training
 
@@ -74,6 +75,10 @@ def run_group(sweep: Sweep, group: Group, on_chunk: Callable[[int], None] = lamb
     }
 
 
+# Per kind: how a group runs, and how the outputs are written.
+KINDS = {"offline": (run_group, report.write_outputs), "online": (online.run_group, online_report.write_outputs)}
+
+
 class Outcome(NamedTuple):
     """What ``run`` did.
 
@@ -103,7 +108,7 @@ def run(sweep: Sweep, progress: bool = True, max_groups: int | None = None,
 
     Args:
       sweep: from ``load``/``parse``.
-      progress: a tqdm bar over all the sweep's proposals.
+      progress: a tqdm bar over all the sweep's proposals (online: robot-cycles, at most).
       max_groups: stop after computing this many groups (outputs are written
         only once every group is done); None: run to the end.
       log: receives one-line progress messages.
@@ -123,21 +128,23 @@ def run(sweep: Sweep, progress: bool = True, max_groups: int | None = None,
     log(f"sweep {sweep.name}: {len(sweep.configs)} settings in {len(groups)} groups ({shapes} compiled "
         f"shape{'s' * (shapes > 1)}); {len(groups) - len(todo)} done, {len(todo)} to run -> {sweep.out}")
     computed = 0
-    with tqdm(total=sum(proposals(sweep, g) for g in groups), disable=not progress, unit="prop",
+    run_one, write_outputs = KINDS[sweep.task]
+    with tqdm(total=sum(work(sweep, g) for g in groups), disable=not progress, unit=UNITS[sweep.task][0],
               unit_scale=True, desc=f"sweep {sweep.name}", dynamic_ncols=True,
-              initial=sum(proposals(sweep, g) for g in groups if results[g.id] is not None)) as bar:
+              initial=sum(work(sweep, g) for g in groups if results[g.id] is not None)) as bar:
         for g in todo:
             if max_groups is not None and computed >= max_groups:
                 log(f"sweep {sweep.name}: stopped after {computed} groups (max_groups); run again to resume")
                 return Outcome(out=sweep.out, groups=len(groups), computed=computed, complete=False, up_to_date=False,
                                seconds=time.perf_counter() - t_start)
             bar.set_postfix(group=f"{groups.index(g) + 1}/{len(groups)}", settings=len(g.members))
-            data = run_group(sweep, g, bar.update)
+            data = run_one(sweep, g, bar.update)
             cache.save_group(sweep, g, data)
             results[g.id] = data
             computed += 1
-    cache.mark_done(sweep, groups, write_outputs(sweep, groups, results))
-    log(f"sweep {sweep.name}: wrote {', '.join(OUTPUTS)} to {sweep.out} ({computed} groups computed, "
+    outputs = write_outputs(sweep, groups, results)
+    cache.mark_done(sweep, groups, outputs)
+    log(f"sweep {sweep.name}: wrote {', '.join(outputs)} to {sweep.out} ({computed} groups computed, "
         f"{time.perf_counter() - t_start:.0f} s)")
     return Outcome(out=sweep.out, groups=len(groups), computed=computed, complete=True, up_to_date=False,
                    seconds=time.perf_counter() - t_start)

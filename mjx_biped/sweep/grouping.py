@@ -1,23 +1,24 @@
 """The plan of a sweep: its settings packed into groups by static shape.
 
-Settings that share their static shapes (network, K, proposal kind, chains,
-epochs, chunk length) are packed along the engine's settings axis S and run
-as one compiled program, in groups of at most ``group_chains`` chains, one
-group after another (the engine is fastest at ~32 chains per device).
+Settings that share their static shapes (offline: network, K, proposal kind,
+chains, epochs, chunk length; online: motion, network, K, physics backend,
+robots, cycles) are packed along a settings axis S and run as one compiled
+program, in groups of at most ``group_chains`` chains (online: robots), one
+group after another (the offline engine is fastest at ~32 chains per device).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
-from mjx_biped.sweep.spec import DEFAULT, DYNAMIC, Sweep, digest, run_seed
-from mjx_biped.tasks.offline import training
+from mjx_biped.sweep.spec import Sweep, digest, kind_of, run_seed
 
 
-def static_config(config: training.RunConfig) -> training.RunConfig:
+def static_config(config):
     """``config`` with its traced fields at their defaults: what fixes the compiled program."""
-    return dataclasses.replace(config, **{k: getattr(DEFAULT, k) for k in DYNAMIC})
+    kind = kind_of(config)
+    return dataclasses.replace(config, **{k: getattr(kind.default, k) for k in kind.dynamic})
 
 
 class Group(NamedTuple):
@@ -32,12 +33,12 @@ class Group(NamedTuple):
     """
 
     id: str
-    static: training.RunConfig
+    static: Any
     members: tuple[int, ...]
     slots: int
 
 
-def run_configs(sweep: Sweep, members) -> list[training.RunConfig]:
+def run_configs(sweep: Sweep, members) -> list:
     """The configurations the members actually run: their seed replaced by ``run_seed``."""
     return [dataclasses.replace(sweep.configs[i], seed=run_seed(sweep.configs[i])) for i in members]
 
@@ -48,7 +49,7 @@ def plan(sweep: Sweep) -> tuple[Group, ...]:
     Settings of one static shape are split into groups of one size S (the last
     one padded up to it), so that they all share one compiled program.
     """
-    by_shape: dict[training.RunConfig, list[int]] = {}
+    by_shape: dict[Any, list[int]] = {}
     for i, config in enumerate(sweep.configs):
         by_shape.setdefault(static_config(config), []).append(i)
     groups = []
@@ -64,3 +65,16 @@ def plan(sweep: Sweep) -> tuple[Group, ...]:
 def proposals(sweep: Sweep, group: Group) -> int:
     """Proposals a group evaluates: settings (with padding) × chains × epochs × K."""
     return group.slots * group.static.chains * group.static.epochs * group.static.k
+
+
+def robot_cycles(sweep: Sweep, group: Group) -> int:
+    """Robot-cycles an online group runs at most: settings (with padding) × robots × max cycles."""
+    return group.slots * group.static.chains * group.static.max_cycles
+
+
+UNITS = {"offline": ("prop", proposals), "online": ("robot-cycle", robot_cycles)}
+
+
+def work(sweep: Sweep, group: Group) -> int:
+    """What a group computes, in the sweep kind's unit (``UNITS``: proposals or robot-cycles)."""
+    return UNITS[sweep.task][1](sweep, group)

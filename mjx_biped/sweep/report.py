@@ -15,7 +15,7 @@ from typing import NamedTuple
 import numpy as np
 
 from mjx_biped.runs.rundir import atomic_write, write_text
-from mjx_biped.sweep.spec import DEFAULT, FIELDS, NOT_IDENTITY, Sweep, run_seed, show
+from mjx_biped.sweep.spec import KINDS, Sweep, run_seed, show
 from mjx_biped.sweep.stats import (
     Test,
     censored_epochs,
@@ -49,12 +49,12 @@ class Setting(NamedTuple):
 
 
 def gather(sweep: Sweep, groups, results: dict[str, dict]) -> list[Setting]:
-    """Per-setting results in file order."""
+    """Per-setting results in file order (a group's own values, ``[]``-shaped, are left out)."""
     out = [None] * len(sweep.configs)
     for g in groups:
         data = results[g.id]
         for j, i in enumerate(g.members):
-            per = {k: v[j] for k, v in data.items() if k != "members"}
+            per = {k: v[j] for k, v in data.items() if np.ndim(v) > 0}
             out[i] = Setting(index=i, label=sweep.labels[i], config=sweep.configs[i],
                              run_seed=run_seed(sweep.configs[i]), data=per)
     return out
@@ -91,11 +91,12 @@ def summary_row(s: Setting) -> dict:
 
 
 def varied_fields(sweep: Sweep) -> list[str]:
-    """RunConfig fields whose value differs between the settings."""
-    return [f for f in FIELDS if len({getattr(c, f) for c in sweep.configs}) > 1]
+    """Config fields whose value differs between the settings."""
+    return [f for f in sweep.kind.fields if len({getattr(c, f) for c in sweep.configs}) > 1]
 
 
-def _cell(x) -> str:
+def cell_text(x) -> str:
+    """A value as a ``summary.csv`` cell."""
     if isinstance(x, (bool, np.bool_)):
         return str(bool(x)).lower()
     if isinstance(x, (float, np.floating)):
@@ -111,8 +112,8 @@ def summary_csv(sweep: Sweep, settings: list[Setting], rows: list[dict]) -> str:
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["setting", "label", *varied, *SUMMARY_STATS])
     for s, row in zip(settings, rows):
-        w.writerow([s.index, s.label, *(_cell(getattr(s.config, f)) for f in varied),
-                    *(_cell(row[k]) for k in SUMMARY_STATS)])
+        w.writerow([s.index, s.label, *(cell_text(getattr(s.config, f)) for f in varied),
+                    *(cell_text(row[k]) for k in SUMMARY_STATS)])
     return buf.getvalue()
 
 
@@ -192,7 +193,7 @@ def acceptance_sentence(s: Setting, row: dict) -> str:
 def is_paper_schedule(config: training.RunConfig) -> bool:
     """The paper's annealing: T = 1000, DeltaT = 0.85, TempVar = 5, DeltaEpoch = 100, reheat to T, LimitsV ±0.5, K = 100."""
     keys = ("t0", "delta_t", "temp_var", "delta_epoch", "t_reheat", "limits_v", "k", "block")
-    return not config.greedy and all(getattr(config, k) == getattr(DEFAULT, k) for k in keys)
+    return not config.greedy and all(getattr(config, k) == getattr(KINDS["offline"].default, k) for k in keys)
 
 
 def fastest(settings: list[Setting]) -> list[Setting]:
@@ -275,7 +276,7 @@ def _table(sweep: Sweep, settings: list[Setting], rows: list[dict]) -> list[str]
                      f"[{_epochs_text(r['converge_epoch_ci_low'], e)}, {_epochs_text(r['converge_epoch_ci_high'], e)}] "
                      f"| {r['best_energy_median']:.4f} ({r['best_energy_iqr']:.4f}) | {r['stable_share']:.0%} "
                      f"| {r['feasible_share']:.0%} | {r['worse_acceptance_start']:.1%} → {r['worse_acceptance_end']:.1%} |")
-    lines += ["", f"Common to all settings: {_common(sweep)}. Each row can be rerun alone with "
+    lines += ["", f"Common to all settings: {common_fields(sweep)}. Each row can be rerun alone with "
               "`python -m mjx_biped.anneal --paper --seed <run_seed>` and its fields (run_seed is in summary.csv).", ""]
     return lines
 
@@ -287,10 +288,12 @@ def report_md(sweep: Sweep, settings: list[Setting], rows: list[dict]) -> str:
                       *_fastest_and_acceptance(settings, rows, base), *_table(sweep, settings, rows)])
 
 
-def _common(sweep: Sweep) -> str:
+def common_fields(sweep: Sweep) -> str:
+    """The fields every setting shares (``f=v, ...``), those that change no trajectory left out."""
     varied = set(varied_fields(sweep))
     c = sweep.configs[0]
-    return ", ".join(f"{f}={show(getattr(c, f))}" for f in FIELDS if f not in varied and f not in NOT_IDENTITY)
+    return ", ".join(f"{f}={show(getattr(c, f))}" for f in sweep.kind.fields
+                     if f not in varied and f not in sweep.kind.not_identity)
 
 
 # ---------------------------------------------------------------- outputs

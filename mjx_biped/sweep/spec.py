@@ -1,10 +1,13 @@
 """Sweep files: the TOML spec of a hyperparameter sweep, parsed and validated into a ``Sweep``.
 
 A sweep file (TOML, read with ``tomllib``) describes a set of settings, each a
-``training.RunConfig``; every key below that is not a sweep key is a
-``RunConfig`` field, so any field is sweepable::
+``training.RunConfig`` (``task = "offline"``) or an ``OnlineConfig``
+(``task = "online"``); every key below that is not a sweep key is a field of
+that class, so any field is sweepable.  Without ``task`` the kind is read from
+the keys (a field only ``OnlineConfig`` has makes it online); a file mixing
+offline-only and online-only fields is refused::
 
-    task = "offline"            # the 50-posture frontal leg raise (the only task so far)
+    task = "offline"            # offline: the 50-posture frontal leg raise; online: Algorithms 3-5 in physics
     out = "results/paper"       # output directory (relative to the working directory)
     epochs = 1000               # any RunConfig field at the top level: fixed for all settings
     chains = 64                 # seeds (independent chains) per setting
@@ -25,6 +28,10 @@ Each setting anneals with ``RunConfig.seed`` replaced by ``run_seed(config)``,
 a hash of the seed and the setting's identity, so its chains do not depend on
 which group it landed in or where, and any row can be rerun alone with
 ``python -m mjx_biped.anneal --seed <run_seed> ...``.
+
+An online setting is one *condition*: all its ``chains`` robots carry both its
+``tilt_deg`` and its ``added_mass`` (the online CLI's clean / tilted / loaded
+groups are three settings of a sweep); ``mjx_biped.sweep.online`` runs them.
 """
 
 from __future__ import annotations
@@ -42,17 +49,49 @@ from typing import Any
 
 from mjx_biped.runs import fields
 from mjx_biped.tasks.offline import training
+from mjx_biped.tasks.online.config import OnlineConfig
 
-DEFAULT = training.RunConfig()
-FIELDS = typing.get_type_hints(training.RunConfig)
-# Fields that only enter the traced settings (sa.Settings), the chain keys or the
-# state's values, each made per setting: settings differing in nothing else share
-# one compiled program (declared ``traced`` on the field, ``runs.fields``).  Every
-# other field is a static shape.
-DYNAMIC = fields.traced_fields(training.RunConfig)
-# Fields that do not change a chain's trajectory (how long, how it is cut into chunks, what counts as converged).
-NOT_IDENTITY = frozenset(FIELDS) - fields.identity_fields(training.RunConfig)
-TASKS = ("offline",)
+
+@dataclasses.dataclass(frozen=True)
+class Kind:
+    """What a sweep of one config class knows of it, all from the fields' declarations (``runs.fields``).
+
+    Attributes:
+      task: the sweep file's ``task``.
+      cls: the config class (``RunConfig`` or ``OnlineConfig``).
+      default: its default instance.
+      fields: field name -> type hint.
+      dynamic: fields that only enter the traced settings, the keys or the
+        state's values, made per setting: settings differing in nothing else
+        share one compiled program (declared ``traced``).  Every other field
+        is a static shape.
+      not_identity: fields that do not change a trajectory (how long, how it
+        is chunked, what counts as converged).
+    """
+
+    task: str
+    cls: type
+    default: Any
+    fields: dict
+    dynamic: frozenset
+    not_identity: frozenset
+
+    @classmethod
+    def of(cls, task: str, config_cls: type) -> Kind:
+        hints = typing.get_type_hints(config_cls)
+        return cls(task=task, cls=config_cls, default=config_cls(), fields=hints,
+                   dynamic=fields.traced_fields(config_cls),
+                   not_identity=frozenset(hints) - fields.identity_fields(config_cls))
+
+
+KINDS = {"offline": Kind.of("offline", training.RunConfig), "online": Kind.of("online", OnlineConfig)}
+TASKS = tuple(KINDS)
+
+
+def kind_of(config) -> Kind:
+    """The ``Kind`` of a config instance."""
+    return next(k for k in KINDS.values() if isinstance(config, k.cls))
+
 SWEEP_KEYS = {"description": str, "claim": str, "task": str, "out": str, "baseline": str, "heatmap": list,
               "thresholds": list, "group_chains": int, "grid": dict, "setting": list}
 
@@ -69,7 +108,7 @@ class Sweep:
       source: where it was read from (for messages).
       text: the file's text (copied into the sweep directory).
       out: the sweep directory.
-      configs: one ``RunConfig`` per setting, in file order (grid, then [[setting]]).
+      configs: one config (``kind.cls``) per setting, in file order (grid, then [[setting]]).
       labels: one unique label per setting.
       grid: the [grid] keys and their values, in file order.
       n_grid: how many leading settings come from the grid.
@@ -80,12 +119,13 @@ class Sweep:
       description: free text for the report.
       claim: a claim that each setting converges faster than the baseline
         (REPORT.md opens with its verdict).
+      task: ``offline`` or ``online`` (``KINDS``).
     """
 
     source: str
     text: str
     out: pathlib.Path
-    configs: tuple[training.RunConfig, ...]
+    configs: tuple[Any, ...]
     labels: tuple[str, ...]
     grid: tuple[tuple[str, tuple], ...]
     n_grid: int
@@ -95,10 +135,15 @@ class Sweep:
     group_chains: int = 64
     description: str = ""
     claim: str = ""
+    task: str = "offline"
 
     @property
     def name(self) -> str:
         return self.out.name
+
+    @property
+    def kind(self) -> Kind:
+        return KINDS[self.task]
 
 
 # ---------------------------------------------------------------- values
@@ -144,20 +189,24 @@ def _coerce(value: Any, hint, where: str) -> Any:
     raise SweepError(f"{where}: expected {_describe(hint)}, got {value!r}")
 
 
-def _fields(table: dict, where: str, skip: tuple[str, ...] = ()) -> dict:
-    """The RunConfig fields of a TOML table, typed; unknown keys are errors."""
+def _fields(kind: Kind, table: dict, where: str, skip: tuple[str, ...] = ()) -> dict:
+    """The config fields of a TOML table, typed; unknown keys (and the other kind's fields) are errors."""
     out = {}
     for key, value in table.items():
         if key in skip:
             continue
-        if key not in FIELDS:
+        if key not in kind.fields:
+            other = next((k for k in KINDS.values() if key in k.fields), None)
+            if other is not None:
+                raise SweepError(f"{where}{key}: a field of {other.task} sweeps, not of this {kind.task} sweep "
+                                 f"(a sweep is one kind: task = {kind.task!r})")
             raise SweepError(f"{where}{key}: unknown key (sweep keys: {', '.join(SWEEP_KEYS)}; "
-                             f"RunConfig fields: {', '.join(FIELDS)})")
-        out[key] = _coerce(value, FIELDS[key], where + key)
+                             f"{kind.cls.__name__} fields: {', '.join(kind.fields)})")
+        out[key] = _coerce(value, kind.fields[key], where + key)
     return out
 
 
-def _checked(config: training.RunConfig, where: str) -> training.RunConfig:
+def _checked(config, where: str):
     try:
         config.validate()
     except training.ConfigError as err:
@@ -179,25 +228,49 @@ def show(value) -> str:
 # ---------------------------------------------------------------- parsing
 
 
-def _base(data: dict, where: str) -> training.RunConfig:
-    """The top level: sweep keys of the right type, a known task, and the fixed fields as a valid RunConfig."""
+def _field_keys(data: dict):
+    """``(where, key)`` of every config-field key of the file: top level, [grid], [[setting]]."""
+    yield from (("", k) for k in data if k not in SWEEP_KEYS)
+    grid = data.get("grid")
+    yield from (("grid.", k) for k in (grid if isinstance(grid, dict) else {}))
+    settings = data.get("setting")
+    for i, table in enumerate(settings if isinstance(settings, list) else [], 1):
+        yield from ((f"setting[{i}].", k) for k in (table if isinstance(table, dict) else {}) if k != "label")
+
+
+def _task(data: dict, where: str) -> str:
+    """The sweep's kind: its ``task``, or read from the keys; a file mixing offline-only and online-only fields is refused."""
+    task = data.get("task")
+    if task is not None:
+        if not isinstance(task, str) or task not in KINDS:
+            raise SweepError(f"{where}task: unknown task {task!r} (known: {', '.join(TASKS)})")
+        return task
+    keys = list(_field_keys(data))
+    only = {t: [at + k for at, k in keys if k in kind.fields and not any(k in o.fields for o in KINDS.values()
+                                                                        if o is not kind)]
+            for t, kind in KINDS.items()}
+    if only["offline"] and only["online"]:
+        raise SweepError(f"{where}{only['online'][0]}: an online field in a sweep that also sets the offline field "
+                         f"{only['offline'][0]} (a sweep is one kind: set task = \"offline\" or \"online\")")
+    return "online" if only["online"] else "offline"
+
+
+def _base(data: dict, kind: Kind, where: str):
+    """The top level: sweep keys of the right type, and the fixed fields as a valid config of ``kind``."""
     for key, value in data.items():
         if key in SWEEP_KEYS:
             if not isinstance(value, SWEEP_KEYS[key]) or isinstance(value, bool):
                 shape = {dict: "a table", list: "a list"}.get(SWEEP_KEYS[key], _describe(SWEEP_KEYS[key]))
                 raise SweepError(f"{where}{key}: expected {shape}, got {value!r}")
-        elif key not in FIELDS:
-            _fields({key: value}, where)
-    task = data.get("task", "offline")
-    if task not in TASKS:
-        raise SweepError(f"{where}task: unknown task {task!r} (known: {', '.join(TASKS)})")
-    fixed = _fields({k: v for k, v in data.items() if k not in SWEEP_KEYS}, where)
+        elif key not in kind.fields:
+            _fields(kind, {key: value}, where)
+    fixed = _fields(kind, {k: v for k, v in data.items() if k not in SWEEP_KEYS}, where)
     for key, value in fixed.items():
-        _checked(training.RunConfig(**{key: value}), f"{where}{key} = {show(value)}")
-    return _checked(training.RunConfig(**fixed), f"{where}top-level fields")
+        _checked(kind.cls(**{key: value}), f"{where}{key} = {show(value)}")
+    return _checked(kind.cls(**fixed), f"{where}top-level fields")
 
 
-def _grid(data: dict, base: training.RunConfig, where: str) -> tuple[tuple[str, tuple], ...]:
+def _grid(data: dict, kind: Kind, base, where: str) -> tuple[tuple[str, tuple], ...]:
     """The [grid] keys and their typed values, each value valid over ``base``."""
     grid_table = data.get("grid")
     if grid_table is None and not data.get("setting", []):
@@ -206,13 +279,13 @@ def _grid(data: dict, base: training.RunConfig, where: str) -> tuple[tuple[str, 
         raise SweepError(f"{where}grid: empty (it needs at least one key with a list of values)")
     grid = []
     for key, values in (grid_table or {}).items():
-        if key not in FIELDS:
-            _fields({key: values}, where + "grid.")
+        if key not in kind.fields:
+            _fields(kind, {key: values}, where + "grid.")
         if not isinstance(values, list):
             raise SweepError(f"{where}grid.{key}: expected a list of values, got {values!r}")
         if not values:
             raise SweepError(f"{where}grid.{key}: empty list of values")
-        typed = tuple(_coerce(v, FIELDS[key], f"{where}grid.{key}") for v in values)
+        typed = tuple(_coerce(v, kind.fields[key], f"{where}grid.{key}") for v in values)
         if len(set(typed)) != len(typed):
             raise SweepError(f"{where}grid.{key}: repeated values {list(values)}")
         for v in typed:
@@ -221,7 +294,7 @@ def _grid(data: dict, base: training.RunConfig, where: str) -> tuple[tuple[str, 
     return tuple(grid)
 
 
-def _settings(data: dict, base: training.RunConfig, grid, where: str) -> tuple[list, list, int]:
+def _settings(data: dict, kind: Kind, base, grid, where: str) -> tuple[list, list, int]:
     """The settings' configs and labels (the grid's product, then each [[setting]]), and how many are the grid's."""
     configs, labels = [], []
     for combo in itertools.product(*(values for _, values in grid)) if grid else ():
@@ -237,7 +310,7 @@ def _settings(data: dict, base: training.RunConfig, grid, where: str) -> tuple[l
         label = table.get("label")
         if label is not None and not isinstance(label, str):
             raise SweepError(f"{at}label: expected a string, got {label!r}")
-        overrides = _fields(table, at, skip=("label",))
+        overrides = _fields(kind, table, at, skip=("label",))
         labels.append(label or (" ".join(f"{k}={show(v)}" for k, v in overrides.items()) or f"setting {i}"))
         configs.append(_checked(dataclasses.replace(base, **overrides), at[:-1]))
     for i, label in enumerate(labels):
@@ -254,9 +327,11 @@ def _settings(data: dict, base: training.RunConfig, grid, where: str) -> tuple[l
 def parse(data: dict, source: str = "sweep", text: str = "") -> Sweep:
     """Builds a ``Sweep`` from a parsed TOML document; raises ``SweepError`` naming the bad key."""
     where = f"{source}: "
-    base = _base(data, where)
-    grid = _grid(data, base, where)
-    configs, labels, n_grid = _settings(data, base, grid, where)
+    task = _task(data, where)
+    kind = KINDS[task]
+    base = _base(data, kind, where)
+    grid = _grid(data, kind, base, where)
+    configs, labels, n_grid = _settings(data, kind, base, grid, where)
     baseline = data.get("baseline")
     if "claim" in data and baseline is None:
         raise SweepError(f"{where}claim: needs a baseline to compare against")
@@ -277,7 +352,8 @@ def parse(data: dict, source: str = "sweep", text: str = "") -> Sweep:
                  configs=tuple(configs), labels=tuple(labels), grid=grid, n_grid=n_grid,
                  baseline=None if baseline is None else labels.index(baseline),
                  heatmap=None if heatmap is None else tuple(heatmap), thresholds=thresholds,
-                 group_chains=group_chains, description=data.get("description", ""), claim=data.get("claim", ""))
+                 group_chains=group_chains, description=data.get("description", ""), claim=data.get("claim", ""),
+                 task=task)
 
 
 def load(path: str | pathlib.Path) -> Sweep:
@@ -306,7 +382,7 @@ def digest(value, n: int = 16) -> str:
     return hashlib.sha256(canonical(value).encode()).hexdigest()[:n]
 
 
-def run_seed(config: training.RunConfig) -> int:
+def run_seed(config) -> int:
     """The seed a setting anneals with: a hash of ``config.seed`` and the setting's identity.
 
     The identity is every field that changes a chain's trajectory and differs
@@ -314,6 +390,7 @@ def run_seed(config: training.RunConfig) -> int:
     Chains, epochs, chunking and the convergence threshold are left out: the
     first chains and epochs of a larger sweep are those of a smaller one.
     """
+    kind = kind_of(config)
     identity = {k: v for k, v in dataclasses.asdict(config).items()
-                if k not in NOT_IDENTITY and v != getattr(DEFAULT, k)}
+                if k not in kind.not_identity and v != getattr(kind.default, k)}
     return int(digest({"seed": config.seed, "setting": identity}, 8), 16)

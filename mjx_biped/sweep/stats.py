@@ -1,10 +1,11 @@
-"""Statistics of a sweep's chains: censored epochs to converge, bootstrap intervals, Mann–Whitney U.
+"""Statistics of a sweep's chains: censored epochs to converge, bootstrap intervals, Mann–Whitney U, Wilson intervals.
 
 Pure NumPy/SciPy functions of per-chain arrays (``[E, C]`` or ``[C]``).
 """
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -74,3 +75,16 @@ def pooled_rate(num: np.ndarray, den: np.ndarray) -> float:
     """``sum(num) / sum(den)`` (pooled over epochs and seeds); NaN where ``den`` sums to 0."""
     den = float(np.sum(den))
     return float(np.sum(num)) / den if den > 0 else float("nan")
+
+
+def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval of a share ``k / n`` (95 % for the default ``z``); (0, 1) for ``n = 0``.
+
+    ``(p + z²/2n ± z·sqrt(p(1−p)/n + z²/4n²)) / (1 + z²/n)``: unlike the normal
+    interval it stays inside [0, 1] and is not empty at k = 0 or k = n.
+    """
+    if n == 0:
+        return 0.0, 1.0
+    p, z2 = k / n, z * z
+    centre, half = p + z2 / (2 * n), z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
+    return max(0.0, (centre - half) / (1 + z2 / n)), min(1.0, (centre + half) / (1 + z2 / n))

@@ -209,3 +209,67 @@ def heatmaps(panels: list[tuple[str, np.ndarray, Callable[[float], str]]], x: tu
     fig.suptitle(title)
     fig.savefig(out_png, dpi=110)
     plt.close(fig)
+
+
+def envelope(panels: list[tuple[str, np.ndarray]], tilts: list[float], masses: list[float],
+             out_png: str | pathlib.Path, level: float = 0.9, title: str = "") -> None:
+    """The robustness envelope: completed share over floor tilt × added mass, one heat map per panel.
+
+    Args:
+      panels: (what the panel is: a motion and its other settings, completed
+        shares ``[len(masses), len(tilts)]``, NaN where no setting ran).
+      tilts, masses: the columns' tilts (degrees) and the rows' added masses (kg).
+      level: the share whose contour is drawn (the envelope's edge).
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(1.4 + 0.55 * max(len(tilts), 4) * len(panels), 1.8 + 0.45 *
+                                                      max(len(masses), 4)), squeeze=False, constrained_layout=True)
+    for ax, (what, share) in zip(axes[0], panels):
+        image = ax.imshow(share, origin="lower", aspect="auto", cmap="RdYlGn", vmin=0.0, vmax=1.0)
+        for (i, j), v in np.ndenumerate(share):
+            if np.isfinite(v):
+                ax.text(j, i, f"{100 * v:.0f}", ha="center", va="center", fontsize="x-small")
+        if min(share.shape) > 1 and np.isfinite(share).all():
+            with warnings.catch_warnings():  # a grid that never crosses the level draws no contour
+                warnings.simplefilter("ignore")
+                ax.contour(share, levels=[level], colors="k", linewidths=2)
+        ax.set_xticks(range(len(tilts)), [f"{v:g}" for v in tilts])
+        ax.set_yticks(range(len(masses)), [f"{v:g}" for v in masses])
+        ax.set_xlabel("floor tilt (deg)")
+        ax.set_ylabel("added mass on the right forearm (kg)")
+        ax.set_title(what, fontsize="medium")
+    fig.colorbar(image, ax=axes[0, -1], label=f"completed share (black contour: {100 * level:.0f} %)")
+    fig.suptitle(title)
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+
+
+def com_bands(cells: list[tuple[str, np.ndarray, np.ndarray]], out_png: str | pathlib.Path, dt: float = 0.004,
+              title: str = "") -> None:
+    """The paper's COM figures (7, 10, 13, 15) over many robots: per cell, the COM's x and y in the left sole
+    frame against time, the median over the robots still running and their 10-90 % band, with the ±0.085 m limit.
+
+    Args:
+      cells: (label, sample cycles ``[T]``, COM ``[robots, T, 2]``; NaN after a robot's verdict).
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(len(cells), 2, figsize=(10, 0.6 + 2.0 * len(cells)), squeeze=False, sharex=True,
+                             constrained_layout=True)
+    for row, (label, cycles, com) in zip(axes, cells):
+        t = cycles * dt
+        for ax, k, name in zip(row, (1, 0), ("COM y (m), frontal", "COM x (m), sagittal")):
+            with warnings.catch_warnings():  # samples where every robot has stopped are NaN
+                warnings.simplefilter("ignore")
+                q10, q50, q90 = np.nanpercentile(com[:, :, k], [10, 50, 90], axis=0)
+            ax.plot(t, q50, "C0-", lw=1.2, label="median")
+            ax.fill_between(t, q10, q90, color="C0", alpha=0.25, lw=0, label="10-90 %")
+            for limit in (-model.SUPPORT_HALF_SIZE, model.SUPPORT_HALF_SIZE):
+                ax.axhline(limit, color="k", ls="--", lw=0.8)
+            ax.set_ylabel(name, fontsize="small")
+            ax.set_title(f"{label} ({len(com)} robots)", fontsize="small")
+    axes[0, 0].legend(loc="best", fontsize="x-small")
+    for ax in axes[-1]:
+        ax.set_xlabel("simulated time (s)")
+    fig.suptitle(title)
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)

@@ -35,8 +35,8 @@ class OnlineConfig(JsonConfig):
                                         "or an .npy file of postures [N, 20]")
     chains: int = like(RunConfig, "chains", 8, help="robots per perturbation group")
     tilt_deg: float = param(1.0, help="floor tilt about X of the tilted group, degrees; 0 = no tilted group",
-                            low=-45.0, high=45.0)
-    added_mass: float = param(round(perturbation.PAPER_ADDED_MASS, 3), low=0.0,
+                            low=-45.0, high=45.0, traced=True)
+    added_mass: float = param(round(perturbation.PAPER_ADDED_MASS, 3), low=0.0, traced=True,
                               help="kg of the 0.1 m sphere on the right forearm of the loaded group; "
                                    "0 = no loaded group")
     seed: int = like(RunConfig, "seed", 0)
@@ -46,13 +46,13 @@ class OnlineConfig(JsonConfig):
                               "CPU, but its loaded robots fall where MJX's complete: not yet explained), or auto "
                               "(native where JAX runs on the CPU, mjx on an accelerator); config.json keeps "
                               "the one chosen")
-    delta_c: float = param(DELTA_C, symbol="Δc", group="controller", low=0.0, low_open=True,
+    delta_c: float = param(DELTA_C, symbol="Δc", group="controller", low=0.0, low_open=True, traced=True,
                            help=f"most a set-point moves per cycle in rad (paper: {DELTA_C:g} = "
                                 f"{DELTA_C / DT:g} rad/s)")
-    delta_e: float = param(0.01, symbol="Δe", group="controller", low=0.0, low_open=True,
+    delta_e: float = param(0.01, symbol="Δe", group="controller", low=0.0, low_open=True, traced=True,
                            help="error under which a target is learned")
-    ankle_gain: float = param(0.1, group="controller", low=0.0, help="Algorithm 5's nudge per cycle as a share of Δc")
-    ankle_deadband: float = param(0.1, group="controller", low=0.0,
+    ankle_gain: float = param(0.1, group="controller", low=0.0, traced=True, help="Algorithm 5's nudge per cycle as a share of Δc")
+    ankle_deadband: float = param(0.1, group="controller", low=0.0, traced=True,
                                   help="Algorithm 5 acts on sensor imbalances above this share of the foot's load")
     t0: float = like(RunConfig, "t0", 1e-3)
     delta_t: float = like(RunConfig, "delta_t", 0.85, help="cooling factor in (0, 1]")
@@ -61,7 +61,7 @@ class OnlineConfig(JsonConfig):
     limits_w: tuple[float, float] = like(RunConfig, "limits_w", (-0.1, 0.1), help="initial weights")
     limits_v: tuple[float, float] = like(RunConfig, "limits_v", (-0.05, 0.05), help="proposal step")
     k: int = like(RunConfig, "k", 50, help="proposals per SA epoch")
-    max_epochs: int = param(4, group="controller", low=0, high=1000,
+    max_epochs: int = param(4, group="controller", low=0, high=1000, traced=True,
                             help="SA epochs allowed per control cycle (0: drive with fixed networks)")
     alpha: float = like(RunConfig, "alpha", 0.75, group="controller", help="weight of mean |target - output|")
     beta: float = like(RunConfig, "beta", 0.25, group="controller",

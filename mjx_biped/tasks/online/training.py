@@ -86,7 +86,7 @@ def restore(run_dir: pathlib.Path, config: OnlineConfig, online: env.Online,
     return disk["robots"], int(disk["cycle"])
 
 
-def _chunk_rule(config: OnlineConfig) -> Callable[[int], int]:
+def chunk_rule(config: OnlineConfig) -> Callable[[int], int]:
     """Chunks of ``chunk_cycles`` from the current cycle, cut to whole ``record_every`` samples (0: too few left)."""
     def chunk(cycle: int) -> int:
         n = min(config.chunk_cycles, config.max_cycles - cycle)
@@ -94,7 +94,7 @@ def _chunk_rule(config: OnlineConfig) -> Callable[[int], int]:
     return chunk
 
 
-def _decided(robots: env.Robot) -> bool:
+def decided(robots: env.Robot) -> bool:
     """Every robot has a verdict (none is still running)."""
     return not (np.asarray(robots.status) == task.Verdict.RUNNING).any()
 
@@ -143,11 +143,11 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
                                                      progress) as bar:
         if not resume:
             ckpt.save(0, _on_disk(robots, 0))
-        done = loop.run(robots, cycle, config.max_cycles, lambda r, n: online.run(r, settings, n), _chunk_rule(config),
+        done = loop.run(robots, cycle, config.max_cycles, lambda r, n: online.run(r, settings, n), chunk_rule(config),
                         sink=lambda c, rec: records.write(c, jax.tree.map(np.asarray, rec)._asdict()),
                         checkpoint=loop.Checkpointing(every=config.checkpoint_every,
                                                       save=lambda c, r: ckpt.save(c, _on_disk(r, c))),
-                        stop=_decided, progress=bar,
+                        stop=decided, progress=bar,
                         watchdog=loop.watchdog(config.watchdog_minutes, "python -m mjx_biped.online"))
     seconds = time.perf_counter() - t_start
     table = finish(rd.path, config, done.state, settings, done.step)
