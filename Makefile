@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 EVOSAX_STAMP := $(VENV)/.installed-evosax
 
-.PHONY: run online sweep test bench viewer video clean
+.PHONY: run online sweep envelope test bench viewer video clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +26,12 @@ online: $(STAMP)
 SWEEP ?= sweeps/schedules.toml
 sweep: $(STAMP)
 	$(PY) -m mjx_biped.sweep $(SWEEP)
+
+## envelope: the online robustness envelope (sweeps/envelope.toml: tilt x added mass x both motions, native
+## physics; resumable, results/envelope/); ENVELOPE=sweeps/paper_online.toml runs the paper's three conditions
+ENVELOPE ?= sweeps/envelope.toml
+envelope: $(STAMP)
+	$(PY) -m mjx_biped.sweep $(ENVELOPE)
 
 ## test: the test suite
 test: $(STAMP)

@@ -181,7 +181,7 @@ def test_run_seed_depends_on_the_setting_not_its_position():
     ("chains = 0\n[grid]\nt0 = [1.0]", "--chains"),
     ('baseline = "nope"\n[grid]\nt0 = [1.0]', "baseline: no setting"),
     ('heatmap = ["t0", "k"]\n[grid]\nt0 = [1.0]', "heatmap"),
-    ('task = "online"\n[grid]\nt0 = [1.0]', "task: unknown task"),
+    ('task = "hybrid"\n[grid]\nt0 = [1.0]', "task: unknown task"),
     ("[[setting]]\ntee = 1.0", "setting[1].tee: unknown key"),
     ('[[setting]]\nlabel = "a"\n[[setting]]\nlabel = "a"\nt0 = 2.0', "'a' is used twice"),
     ("[[setting]]\n[[setting]]", "the same configuration"),

@@ -1,0 +1,160 @@
+"""Online sweeps: the kind from the keys, traced fields in one program, a cell = an online run alone, resume, bad input."""
+
+import csv
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from mjx_biped import sweep
+from mjx_biped.cli import sweep as sweep_cli
+from mjx_biped.sweep import online_report
+from mjx_biped.sweep.cache import load_group
+from mjx_biped.sweep.report import gather
+from mjx_biped.sweep.stats import wilson
+from mjx_biped.tasks.online import training
+from mjx_biped.tasks.online.config import OnlineConfig
+
+# Two cells of 2 robots, 200 cycles (native physics): with group_chains = 2 one cell per group, with 4 one group.
+TINY = """
+task = "online"
+out = "{out}"
+physics = "native"
+chains = 2
+max_cycles = 200
+chunk_cycles = 100
+record_every = 25
+group_chains = {group_chains}
+watchdog_minutes = 10.0
+
+[grid]
+tilt_deg = [0.0, 2.0]
+added_mass = [{mass}]
+"""
+PER_ROBOT = ("status", "finished", "sa_epochs", "worst_excursion", "targets", "com")
+
+
+def tiny_file(tmp_path, name, group_chains=2, mass="0.0"):
+    path = tmp_path / f"{name}.toml"
+    path.write_text(TINY.format(out=tmp_path / name, group_chains=group_chains, mass=mass))
+    return path
+
+
+def cells(sw):
+    groups = sweep.plan(sw)
+    return gather(sw, groups, {g.id: load_group(sw, g) for g in groups})
+
+
+@pytest.fixture(scope="module")
+def resumed(tmp_path_factory):
+    """The tiny sweep stopped after its first group, then resumed, through the CLI."""
+    path = tiny_file(tmp_path_factory.mktemp("resumed"), "tiny")
+    assert sweep_cli.main([str(path), "--no-progress", "--max-groups", "1"]) == 0
+    sw = sweep.load(path)
+    assert len(list((sw.out / "groups").iterdir())) == 1 and not (sw.out / "summary.csv").exists()
+    first = next((sw.out / "groups").iterdir()).read_bytes()
+    assert sweep_cli.main([str(path), "--no-progress"]) == 0
+    assert next(p for p in (sw.out / "groups").iterdir() if p.read_bytes() == first)  # kept, not recomputed
+    return sw
+
+
+def test_online_kind_traced_fields_share_one_program():
+    data = {"physics": "native", "chains": 2, "group_chains": 64,
+            "grid": {"tilt_deg": [0.0, 0.5], "added_mass": [0.0, 1.0], "delta_c": [7e-5, 1.4e-4], "t0": [1e-3, 1e-2],
+                     "ankle_gain": [0.0, 0.1], "max_epochs": [2, 4]}}
+    sw = sweep.parse(data)
+    assert sw.task == "online" and all(isinstance(c, OnlineConfig) for c in sw.configs) and len(sw.configs) == 64
+    groups = sweep.plan(sw)
+    assert len(groups) == 2 and len({g.static for g in groups}) == 1  # 32 cells × 2 robots per group
+    motions = sweep.plan(sweep.parse({**data, "grid": {"motion": ["frontal", "sagittal"], "tilt_deg": [0.0, 1.0]}}))
+    assert len({g.static for g in motions}) == 2  # the motion is a shape: one program each
+    offline = sweep.parse({"chains": 4, "epochs": 10, "grid": {"t0": [1.0, 2.0]}})
+    assert offline.task == "offline" and len(sweep.plan(offline)) == 1
+
+
+def test_outputs_and_resume(resumed):
+    out = resumed.out
+    for name in (*online_report.OUTPUTS, "envelope.png", "done.json", "sweep.toml"):
+        assert (out / name).is_file(), name
+    rows = list(csv.DictReader((out / "summary.csv").open()))
+    assert [r["label"] for r in rows] == list(resumed.labels) and all(r["robots"] == "2" for r in rows)
+    for r, c in zip(rows, cells(resumed)):
+        shares = [float(r[f"{v}_share"]) for v in ("completed", "fell", "diverged", "timeout")]
+        assert math.isclose(sum(shares), 1.0)
+        k = int(np.sum(c.data["status"] == 1))
+        assert (float(r["completed_ci_low"]), float(r["completed_ci_high"])) == pytest.approx(wilson(k, 2))
+        assert float(r["sa_epochs_median"]) == np.median(c.data["sa_epochs"]) > 0
+        assert c.data["com"].shape == (2, 8, 2) and list(c.data["record_cycle"]) == list(range(25, 201, 25))
+    report = (out / "REPORT.md").read_text()
+    assert "## The paper's claims" in report and "## The envelope" in report and "robot-steps/s" in report
+    assert "The frontal leg raise on a flat floor" in report  # the tilt 0, mass 0 cell is the paper's first
+    again = sweep.run(resumed, progress=False)
+    assert (again.computed, again.up_to_date) == (0, True)
+
+
+def test_a_cell_is_an_online_run_alone_and_does_not_depend_on_its_group(resumed, tmp_path):
+    packed = sweep.load(tiny_file(tmp_path, "packed", group_chains=4))
+    assert len(sweep.plan(packed)) == 1 and len(sweep.plan(resumed)) == 2
+    sweep.run(packed, progress=False)
+    for a, b in zip(cells(resumed), cells(packed)):
+        for k in PER_ROBOT:
+            np.testing.assert_array_equal(a.data[k], b.data[k], err_msg=f"{a.label} {k}")
+    clean = cells(resumed)[0]
+    config = dataclasses.replace(resumed.configs[0], seed=sweep.run_seed(resumed.configs[0]))
+    alone = training.run(config, tmp_path / "alone", progress=False)
+    assert [g[0] for g in config.groups()] == ["clean"]
+    np.testing.assert_array_equal(np.asarray(alone.robots.status), clean.data["status"])
+    np.testing.assert_array_equal(np.asarray(alone.robots.chain.epoch), clean.data["sa_epochs"])
+    np.testing.assert_array_equal(np.asarray(alone.robots.worst_excursion), clean.data["worst_excursion"])
+
+
+def test_wilson_interval():
+    assert wilson(0, 0) == (0.0, 1.0)
+    lo, hi = wilson(0, 16)
+    assert lo == 0.0 and hi == pytest.approx(0.1936, abs=1e-4)
+    lo, hi = wilson(16, 16)
+    assert hi == 1.0 and lo == pytest.approx(0.8064, abs=1e-4)
+    lo, hi = wilson(58, 64)  # 90.6 %
+    assert lo == pytest.approx(0.8104, abs=1e-3) and hi == pytest.approx(0.9563, abs=1e-3)
+
+
+HEAD = 'out = "{out}"\nphysics = "native"\n'
+
+
+@pytest.mark.parametrize("text,needle", [
+    ('task = "online"\nfoo = 1\n[grid]\ntilt_deg = [0.0]', "foo: unknown key"),
+    ("[grid]\ntilt_degs = [0.0, 1.0]", "grid.tilt_degs: unknown key"),
+    ("epochs = 10\n[grid]\ntilt_deg = [0.0, 1.0]", "physics: an online field in a sweep that also sets the offline field epochs"),
+    ('[grid]\nadded_mass = [0.0]\n[[setting]]\ngreedy = true', "setting[1].greedy"),
+    ('task = "online"\nepochs = 10\n[grid]\ntilt_deg = [0.0]', "epochs: a field of offline sweeps"),
+    ('task = "hybrid"\n[grid]\ntilt_deg = [0.0]', "task: unknown task"),
+    ("[grid]\ntilt_deg = [0.0, 50.0]", "grid.tilt_deg = 50: --tilt-deg must be in [-45, 45]"),
+    ("[grid]\nadded_mass = [-1.0]", "--added-mass must be >= 0"),
+    ('motion = "walk"\n[grid]\ntilt_deg = [0.0]', "--motion must be one of"),
+    ('[grid]\nphysics = ["native", "warp"]', "--physics must be one of"),
+    ("record_every = 25\nchunk_cycles = 110\n[grid]\ntilt_deg = [0.0]", "--chunk-cycles must be a multiple"),
+    ("[grid]\ndelta_c = [0.0]", "--delta-c (Δc) must be > 0"),
+    ("[grid]\nmax_epochs = [2000]", "--max-epochs must be in [0, 1000]"),
+])
+def test_bad_online_sweep_files_exit_2_with_one_line_naming_the_key(capsys, tmp_path, text, needle):
+    path = tmp_path / "bad.toml"
+    path.write_text(HEAD.format(out=tmp_path / "out") + text + "\n")
+    assert sweep_cli.main([str(path), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err and err.startswith(sweep_cli.PROG), err
+    assert not (tmp_path / "out").exists()
+
+
+def test_shipped_online_sweep_files():
+    envelope, paper = sweep.load("sweeps/envelope.toml"), sweep.load("sweeps/paper_online.toml")
+    assert envelope.task == paper.task == "online"
+    assert all(c.physics == "native" for c in (*envelope.configs, *paper.configs))
+    tilts = sorted({c.tilt_deg for c in envelope.configs})
+    masses = sorted({c.added_mass for c in envelope.configs})
+    assert tilts[0] == 0 and max(np.diff(tilts)) <= 0.5 and masses[0] == 0 and max(np.diff(masses)) <= 1
+    assert {c.motion for c in envelope.configs} == {c.motion for c in paper.configs} == {"frontal", "sagittal"}
+    assert min(c.chains for c in envelope.configs) >= 16 and min(c.chains for c in paper.configs) >= 64
+    conditions = {(c.motion, c.tilt_deg, c.added_mass) for c in paper.configs}
+    assert conditions == {(m, *p) for m in ("frontal", "sagittal") for p in online_report.PAPER_CONDITIONS}
+    assert len({g.static for g in sweep.plan(paper)}) == 2  # one program per motion
