@@ -14,6 +14,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import warnings
 from typing import NamedTuple
 
 import numpy as np
@@ -133,6 +134,8 @@ def _edge(panel: Panel, values: list[float], along: str) -> tuple[float | None, 
     first value where fewer than HALF complete (None: none)."""
     point = (lambda v: (v, 0.0)) if along == "tilt_deg" else (lambda v: (0.0, v))
     shares = [(v, panel.completed(*point(v))) for v in values if panel.at(*point(v))]
+    if not shares:
+        return None, None
     held = None
     for v, s in shares:
         if s < LEVEL:
@@ -149,6 +152,8 @@ def envelope_lines(panel: Panel, tilts: list[float], masses: list[float]) -> lis
         if len(values) < 2:
             continue
         held, broke = _edge(panel, values, along)
+        if held is None and broke is None:  # no cell of this panel lies on the axis
+            continue
         held_text = "not even at 0" if held is None else f"up to {held:g}{unit}"
         broke_text = (f"fewer than {HALF:.0%} complete from {broke:g}{unit}" if broke is not None else
                       f"the grid (to {values[-1]:g}{unit}) never reaches a condition where fewer than {HALF:.0%} "
@@ -214,7 +219,8 @@ def claim_lines(cells: list[Setting]) -> list[str]:
             f"{done.text()} complete, {share([c], Verdict.FELL).text()} fell, "
             f"{share([c], Verdict.DIVERGED).text()} diverged; {outside} of {len(d['status'])} robots' COM left the "
             f"±0.085 m support at some single-support cycle (worst excursion {d['worst_excursion'].max():+.4f} m); "
-            f"median SA epochs {np.median(d['sa_epochs']):.0f}.")
+            f"median SA epochs {np.median(d['sa_epochs']):.0f}"
+            + (f"; {share([c], Verdict.RUNNING).k} timed out (raise max_cycles)." if (d["status"] == Verdict.RUNNING).any() else "."))
     return lines or ["- No cell of this sweep is one of the paper's conditions (flat; 1° tilt; "
                      f"{PAPER_MASS:g} kg): see sweeps/paper_online.toml."]
 
@@ -281,7 +287,8 @@ def write_outputs(sweep: Sweep, groups, results: dict[str, dict]) -> list[str]:
     write_text(out / "summary.csv", summary_csv(sweep, cells, rows))
     bands = {}
     for c in cells:
-        with np.errstate(all="ignore"):
+        with warnings.catch_warnings():  # samples where every robot has stopped are NaN
+            warnings.simplefilter("ignore")
             q = np.nanpercentile(c.data["com"], [10, 50, 90], axis=0)  # [3, T, 2]
         bands.update({f"s{c.index}_cycle": c.data["record_cycle"], f"s{c.index}_com_q10": q[0],
                       f"s{c.index}_com_median": q[1], f"s{c.index}_com_q90": q[2]})
