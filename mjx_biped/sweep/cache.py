@@ -2,8 +2,8 @@
 
 The sweep directory holds ``sweep.toml`` (the file's text), ``groups/<id>.npz``
 (each finished group, written atomically: a restarted sweep recomputes none of
-them), and, once all are done, ``curves.npz``, ``summary.csv``, the figures and
-``REPORT.md``; ``done.json`` marks a sweep whose outputs are up to date: it holds
+them), and, once all are done, ``summary.csv``, the figures, ``REPORT.md`` and
+``curves.npz`` (offline) or ``traces.npz`` (online); ``done.json`` marks a sweep whose outputs are up to date: it holds
 a digest of the plan, the report's keys and the analysis code.
 """
 
