@@ -11,7 +11,7 @@ from mjx_biped import sweep
 from mjx_biped.cli import sweep as sweep_cli
 from mjx_biped.sweep import online_report
 from mjx_biped.sweep.cache import load_group
-from mjx_biped.sweep.report import gather
+from mjx_biped.sweep.report import Setting, gather
 from mjx_biped.sweep.stats import wilson
 from mjx_biped.tasks.online import training
 from mjx_biped.tasks.online.config import OnlineConfig
@@ -158,3 +158,23 @@ def test_shipped_online_sweep_files():
     conditions = {(c.motion, c.tilt_deg, c.added_mass) for c in paper.configs}
     assert conditions == {(m, *p) for m in ("frontal", "sagittal") for p in online_report.PAPER_CONDITIONS}
     assert len({g.static for g in sweep.plan(paper)}) == 2  # one program per motion
+
+
+def test_report_verdicts_and_envelope_edges_from_given_verdicts():
+    """REPORT.md's rules on given robot verdicts: a claim holds / fails by the Wilson interval against 90 %;
+    the envelope's edge is the last tilt up to which >= 90 % complete and the first where < 50 % do."""
+    sw = sweep.parse({"physics": "native", "chains": 64, "grid": {"tilt_deg": [0.0, 0.5, 1.0], "added_mass": [0.0]}})
+    completed = {0.0: 64, 0.5: 61, 1.0: 20}  # 100 %, 95 % (CI 87-98 %), 31 %
+    status = lambda k: np.array([1] * k + [2] * (64 - k), np.int8)
+    cells = [Setting(index=i, label=label, config=c, run_seed=sweep.run_seed(c),
+                     data={"status": status(completed[c.tilt_deg]), "finished": np.full(64, 25000, np.int32),
+                           "sa_epochs": np.full(64, 3000, np.int32), "worst_excursion": np.full(64, -0.05, np.float32),
+                           "cycles_run": np.int32(26000)})
+             for i, (label, c) in enumerate(zip(sw.labels, sw.configs))]
+    rows = [online_report.summary_row(c) for c in cells]
+    report = online_report.report_md(sw, cells, rows, (1000, 1.0))
+    flat, tilted = (line for line in report.splitlines() if line.startswith("- The frontal"))
+    assert "on a flat floor" in flat and "the claim holds" in flat and "100 % (64/64; 95 % CI 94–100 %)" in flat
+    assert "tilted 1°" in tilted and "the claim fails" in tilted and "31 % (20/64" in tilted
+    assert "≥ 90% complete up to 0.5°; fewer than 50% complete from 1°" in report
+    assert rows[1]["fell_share"] == 3 / 64 and rows[1]["cycles_to_complete_median"] == 25000
