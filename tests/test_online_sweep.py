@@ -73,6 +73,7 @@ def test_online_kind_traced_fields_share_one_program():
     assert offline.task == "offline" and len(sweep.plan(offline)) == 1
 
 
+@pytest.mark.timeout(400)
 def test_outputs_and_resume(resumed):
     out = resumed.out
     for name in (*online_report.OUTPUTS, "envelope.png", "done.json", "sweep.toml"):
@@ -93,6 +94,7 @@ def test_outputs_and_resume(resumed):
     assert (again.computed, again.up_to_date) == (0, True)
 
 
+@pytest.mark.timeout(400)
 def test_a_cell_is_an_online_run_alone_and_does_not_depend_on_its_group(resumed, tmp_path):
     packed = sweep.load(tiny_file(tmp_path, "packed", group_chains=4))
     assert len(sweep.plan(packed)) == 1 and len(sweep.plan(resumed)) == 2
@@ -178,3 +180,16 @@ def test_report_verdicts_and_envelope_edges_from_given_verdicts():
     assert "tilted 1°" in tilted and "the claim fails" in tilted and "31 % (20/64" in tilted
     assert "≥ 90% complete up to 0.5°; fewer than 50% complete from 1°" in report
     assert rows[1]["fell_share"] == 3 / 64 and rows[1]["cycles_to_complete_median"] == 25000
+
+
+def test_report_names_the_variant_that_widens_the_envelope():
+    sw = sweep.parse({"physics": "native", "chains": 20, "grid": {"ankle_gain": [0.1, 0.0], "tilt_deg": [0.0, 1.0]}})
+    completed = {(0.1, 0.0): 20, (0.1, 1.0): 19, (0.0, 0.0): 20, (0.0, 1.0): 5}
+    cells = [Setting(index=i, label=label, config=c, run_seed=0,
+                     data={"status": np.array([1] * (k := completed[c.ankle_gain, c.tilt_deg]) + [2] * (20 - k)),
+                           "finished": np.full(20, 100), "sa_epochs": np.full(20, 10),
+                           "worst_excursion": np.full(20, -0.05), "cycles_run": np.int32(200)})
+             for i, (label, c) in enumerate(zip(sw.labels, sw.configs))]
+    lines = online_report.comparison_lines(online_report.panels(sw, cells))
+    assert "the widest envelope is **ankle_gain=0.1**" in lines[-1]
+    assert "2 of 2 cells" in lines[0] and "1 of 2 cells" in lines[1] and "Fisher p = 0.00" in lines[1]

@@ -192,9 +192,11 @@ def comparison_lines(all_panels: list[Panel]) -> list[str]:
                 f"{stats.fisher_exact([[s.k, s.n - s.k], [first.k, first.n - first.k]]).pvalue:.3g}")
             lines.append(f"- {motion}: **{p.name}**: {inside} of {len(p.cells)} cells ≥ {LEVEL:.0%} completed; "
                          f"completed over the grid {s.text()}{vs}.")
-        best = max(ps, key=lambda p: (sum(share([c], Verdict.COMPLETED).value >= LEVEL for c in p.cells),
-                                      share(p.cells, Verdict.COMPLETED).value))
-        lines.append(f"- {motion}: the widest envelope is **{best.name}**.")
+        width = lambda p: (sum(share([c], Verdict.COMPLETED).value >= LEVEL for c in p.cells),
+                           share(p.cells, Verdict.COMPLETED).value)
+        widest = [p for p in ps if width(p) == max(map(width, ps))]
+        lines.append(f"- {motion}: the widest envelope is **{widest[0].name}**." if len(widest) == 1 else
+                     f"- {motion}: no variant is wider: {', '.join(p.name for p in widest)} tie.")
     return lines
 
 
