@@ -86,6 +86,7 @@ def test_outputs_and_resume(resumed):
         k = int(np.sum(c.data["status"] == 1))
         assert (float(r["completed_ci_low"]), float(r["completed_ci_high"])) == pytest.approx(wilson(k, 2))
         assert float(r["sa_epochs_median"]) == np.median(c.data["sa_epochs"]) > 0
+        assert r["targets"] == "51" and 0 <= float(r["targets_learned_median"]) <= 51
         assert c.data["com"].shape == (2, 8, 2) and list(c.data["record_cycle"]) == list(range(25, 201, 25))
     report = (out / "REPORT.md").read_text()
     assert "## The paper's claims" in report and "## The envelope" in report and "robot-steps/s" in report
@@ -171,6 +172,7 @@ def test_report_verdicts_and_envelope_edges_from_given_verdicts():
     cells = [Setting(index=i, label=label, config=c, run_seed=sweep.run_seed(c),
                      data={"status": status(completed[c.tilt_deg]), "finished": np.full(64, 25000, np.int32),
                            "sa_epochs": np.full(64, 3000, np.int32), "worst_excursion": np.full(64, -0.05, np.float32),
+                           "targets": np.full(64, 51, np.int16), "n_targets": np.int16(51),
                            "cycles_run": np.int32(26000)})
              for i, (label, c) in enumerate(zip(sw.labels, sw.configs))]
     rows = [online_report.summary_row(c) for c in cells]
@@ -180,6 +182,7 @@ def test_report_verdicts_and_envelope_edges_from_given_verdicts():
     assert "tilted 1°" in tilted and "the claim fails" in tilted and "31 % (20/64" in tilted
     assert "≥ 90% complete up to 0.5°; fewer than 50% complete from 1°" in report
     assert rows[1]["fell_share"] == 3 / 64 and rows[1]["cycles_to_complete_median"] == 25000
+    assert rows[1]["targets_learned_median"] == rows[1]["targets"] == 51
 
 
 def test_report_names_the_variant_that_widens_the_envelope():

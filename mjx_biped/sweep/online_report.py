@@ -65,7 +65,8 @@ def share(cells: list[Setting], verdict: Verdict) -> Share:
 SUMMARY_STATS = ("robots", "run_seed", "completed_share", "completed_ci_low", "completed_ci_high", "fell_share",
                  "fell_ci_low", "fell_ci_high", "diverged_share", "diverged_ci_low", "diverged_ci_high",
                  "timeout_share", "cycles_to_complete_median", "cycles_to_complete_q25", "cycles_to_complete_q75",
-                 "worst_excursion_max", "worst_excursion_median", "sa_epochs_median", "sa_epochs_mean", "cycles_run")
+                 "worst_excursion_max", "worst_excursion_median", "sa_epochs_median", "sa_epochs_mean",
+                 "targets_learned_median", "targets", "cycles_run")
 
 
 def summary_row(c: Setting) -> dict:
@@ -83,6 +84,7 @@ def summary_row(c: Setting) -> dict:
             "worst_excursion_max": float(d["worst_excursion"].max()),
             "worst_excursion_median": float(np.median(d["worst_excursion"])),
             "sa_epochs_median": float(np.median(d["sa_epochs"])), "sa_epochs_mean": float(np.mean(d["sa_epochs"])),
+            "targets_learned_median": float(np.median(d["targets"])), "targets": int(d["n_targets"]),
             "cycles_run": int(d["cycles_run"])}
 
 
