@@ -128,7 +128,7 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
     settings = config.settings()
     if resume:
         robots, cycle = restore(rd.path, config, online, settings)
-        if (cycle >= config.max_cycles or _decided(robots)) and _summarised(rd.path):
+        if (cycle >= config.max_cycles or decided(robots)) and _summarised(rd.path):
             # A finished run: nothing to run or write (its files stay byte for byte as they are).
             return Result(run_dir=rd.path, config=config, robots=robots, seconds=0.0, cycles_run=0,
                           table=closing_table(config, robots, cycle), finished=True)
