@@ -20,7 +20,7 @@ from mujoco import mjx
 from test_balance import CHUNK, CONFIG
 
 from mjx_biped.cli import online as online_cli
-from mjx_biped.robot import native, perturbation
+from mjx_biped.robot import model, native, perturbation
 from mjx_biped.tasks.online import env, physics, task, training
 
 NATIVE = dataclasses.replace(CONFIG, physics="native")
@@ -28,23 +28,57 @@ pytestmark = pytest.mark.timeout(900)
 
 
 def test_stepper_follows_mj_step(mj_model):
-    """Rollout's steps with the carried warm start are MuJoCo's own steps (a solver tolerance apart)."""
+    """Rollout's steps with the carried warm start are MuJoCo's own steps (a solver tolerance apart), for every
+    perturbation: clean, tilted and loaded robots in one batch, each against ``mj_step`` on its own model and data.
+
+    (The pool's ``MjData`` are made for the nominal model: a perturbed model of another structure, as the
+    loaded one once was with the sphere as an extra geom, steps wrong without any error from ``rollout``.)
+    """
     stepper = native.Stepper(mj_model, threads=2)
-    state, warm, _ = stepper.initial(np.zeros(2), np.zeros(2))
-    d = mujoco.MjData(mj_model)
-    mujoco.mj_forward(mj_model, d)
-    ctrl = np.zeros((2, mj_model.nu))
-    ctrl[:, 0] = 0.05  # a set-point away from the pose, so the robot moves
-    d.ctrl[:] = ctrl[0]
+    tilt = np.array([0.0, perturbation.PAPER_TILT, 0.0])
+    mass = np.array([0.0, 0.0, perturbation.PAPER_ADDED_MASS])
+    state, warm, _ = stepper.initial(tilt, mass)
+    refs = [(m, mujoco.MjData(m)) for m in stepper.models(tilt, mass)]
+    ctrl = np.zeros((3, mj_model.nu))
+    ctrl[:, 0] = 0.05  # a set-point away from the pose, so the robots move
+    for m, d in refs:
+        mujoco.mj_forward(m, d)
+        d.ctrl[:] = ctrl[0]
     for _ in range(200):
-        state, warm, sensordata, ok = stepper.step(np.zeros(2), np.zeros(2), state, warm, ctrl)
-        mujoco.mj_step(mj_model, d)
+        state, warm, sensordata, ok = stepper.step(tilt, mass, state, warm, ctrl)
+        for m, d in refs:
+            mujoco.mj_step(m, d)
     assert ok.all()
-    ref = np.empty(stepper.nstate)
-    mujoco.mj_getState(mj_model, d, ref, native.FULLPHYSICS)
-    np.testing.assert_allclose(state, np.stack([ref, ref]), atol=1e-9)
-    np.testing.assert_allclose(warm[0], d.qacc_warmstart, atol=1e-6)
-    assert np.abs(state[0, 1:1 + mj_model.nq] - mj_model.qpos0).max() > 1e-3  # it moved
+    ref = np.empty((3, stepper.nstate))
+    for i, (m, d) in enumerate(refs):
+        mujoco.mj_getState(m, d, ref[i], native.FULLPHYSICS)
+        np.testing.assert_allclose(warm[i], d.qacc_warmstart, atol=1e-6)
+        np.testing.assert_allclose(sensordata[i], d.sensordata, atol=1e-6)
+    np.testing.assert_allclose(state, ref, atol=1e-9)
+    assert np.abs(state[:, 1:1 + mj_model.nq] - mj_model.qpos0).max() > 1e-3  # they moved
+    assert np.abs(state[2] - state[0]).max() > 1e-4  # and the load changed how
+
+
+def test_loaded_model_is_the_compiled_sphere(mj_model):
+    """The native loaded model: the nominal structure, with what MuJoCo's compiler makes of the MJCF plus the sphere."""
+    spec = mujoco.MjSpec.from_file(str(model.MODEL_PATH))
+    spec.body(model.LOADED_BODY).add_geom(
+        type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[model.SPHERE_RADIUS, 0, 0],
+        pos=mj_model.site(model.LOAD_SITE).pos, mass=perturbation.PAPER_ADDED_MASS, contype=0, conaffinity=0)
+    compiled = spec.compile()
+    loaded = perturbation.native(mj_model, 0.0, perturbation.PAPER_ADDED_MASS)
+    assert loaded.ngeom == mj_model.ngeom and compiled.ngeom == mj_model.ngeom + 1
+    for field in ("body_mass", "body_ipos", "body_iquat", "body_inertia", "body_subtreemass", "body_invweight0",
+                  "dof_invweight0", "dof_M0", "actuator_acc0"):
+        np.testing.assert_allclose(getattr(loaded, field), getattr(compiled, field), rtol=1e-12, atol=1e-12,
+                                   err_msg=field)
+    assert loaded.stat.meaninertia == compiled.stat.meaninertia
+    assert np.abs(loaded.body_invweight0 - mj_model.body_invweight0).max() > 1.0  # recomputed, not nominal
+    # MJX's overrides (masses only) give the same mass fields; it keeps the nominal invweight0 (perturbation.py).
+    mx = perturbation.Overrides.of(mj_model).apply(mjx.put_model(mj_model, impl="jax"),
+                                                   perturbation.make(0.0, perturbation.PAPER_ADDED_MASS))
+    for field in ("body_mass", "body_ipos", "body_inertia", "body_subtreemass"):
+        np.testing.assert_allclose(getattr(mx, field), getattr(loaded, field), rtol=1e-6, atol=1e-6, err_msg=field)
 
 
 def test_perturbed_models_and_divergence(mj_model):

@@ -6,7 +6,8 @@ time, qpos, qvel; this model has no activations, mocap bodies or plugins) and
 the solver's warm start (``qacc_warmstart``).  ``Stepper.step`` advances every
 robot of a batch by one ``mj_step`` through ``mujoco.rollout.Rollout`` (a
 persistent thread pool), each robot with the ``MjModel`` of its perturbation
-(``perturbation.native``: rotated gravity, the sphere as a geom), and returns
+(``perturbation.native``: rotated gravity, the sphere's inertia; the nominal model's
+structure, so the pool's ``MjData`` fit every robot), and returns
 the new pair and the sensordata.  The warm start after a step is the step's
 ``qacc``, recovered from the Euler update ``qvel' = qvel + h·qacc`` (eulerdamp
 off: ``assets/biped.xml``; to ~1e-21 of MuJoCo's own), since ``rollout``
@@ -26,6 +27,12 @@ from mujoco import rollout
 from mjx_biped.robot import perturbation
 
 FULLPHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS
+
+
+def _sizes(m: mujoco.MjModel) -> tuple[int, ...]:
+    """The sizes an ``MjData`` is allocated for (``rollout`` does not check that a data fits its model)."""
+    return tuple(getattr(m, n) for n in ("nq", "nv", "nu", "na", "nbody", "njnt", "ngeom", "nsite", "nsensor",
+                                         "nsensordata", "nconmax", "njmax", "neq", "nmocap", "nuserdata"))
 
 
 class Stepper:
@@ -54,7 +61,10 @@ class Stepper:
         """The model of one perturbation (``tilt`` in rad, ``added_mass`` in kg), built once."""
         key = (float(tilt), float(added_mass))
         if key not in self._models:
-            self._models[key] = perturbation.native(self.m, float(np.rad2deg(key[0])), key[1])
+            m = perturbation.native(self.m, float(np.rad2deg(key[0])), key[1])
+            if _sizes(m) != _sizes(self.m):  # the pool steps every robot with MjData made for self.m
+                raise ValueError("a perturbed model must keep the nominal model's structure")
+            self._models[key] = m
         return self._models[key]
 
     def models(self, tilt: np.ndarray, added_mass: np.ndarray) -> list[mujoco.MjModel]:

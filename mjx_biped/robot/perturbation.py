@@ -12,12 +12,17 @@ tilted and loaded robots side by side (``vmap`` over the robots with
   replaced by those of forearm + sphere, and the subtree masses of its
   ancestors grow by the same amount.
 
-The body's ``*_invweight0`` (only used to scale contact softness) keep their
-nominal values.
+MJX keeps the nominal ``body_invweight0`` / ``dof_invweight0`` (they scale the
+constraints' softness; recomputing them is a solve with the mass matrix at
+``qpos0``, not a field override): an approximation, since the loaded robot's
+differ (its feet's, the ones that touch the floor, by 0.4 %).  Native MuJoCo
+(``native``) recomputes them, so its loaded model is the one the MJCF with the
+sphere compiles to.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from typing import NamedTuple
 
@@ -52,14 +57,26 @@ def make(tilt_deg=0.0, added_mass=0.0) -> Perturbation:
 
 
 def native(m: mujoco.MjModel, tilt_deg: float = 0.0, added_mass: float = 0.0) -> mujoco.MjModel:
-    """The same perturbation for native MuJoCo: a copy of ``m`` with rotated gravity and the sphere as a geom."""
-    spec = mujoco.MjSpec.from_file(str(MODEL_PATH))
+    """The same perturbation for native MuJoCo: a copy of ``m`` with rotated gravity and the sphere's inertia.
+
+    The sphere is composed with the forearm by MuJoCo's compiler (an MJCF copy
+    with the sphere as a collision-free geom); its body's mass, COM and inertia
+    and the solver's inertia scale (``stat.meaninertia``) are copied into ``m``,
+    and ``mj_setConst`` recomputes what derives from them (subtree masses,
+    ``*_invweight0``, ``dof_M0``, ``actuator_acc0``).  So the copy has ``m``'s
+    structure (one ``MjData`` of ``m`` steps it: ``native.Stepper``) and the
+    loaded robot's physics exactly as the compiler gives it.
+    """
+    out = copy.copy(m)
     if added_mass:
-        site = m.site(LOAD_SITE)
+        spec = mujoco.MjSpec.from_file(str(MODEL_PATH))
         spec.body(LOADED_BODY).add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[SPHERE_RADIUS, 0, 0],
-                                        pos=site.pos, mass=added_mass, contype=0, conaffinity=0,
-                                        rgba=[0.8, 0.3, 0.2, 1])
-    out = spec.compile()
+                                        pos=m.site(LOAD_SITE).pos, mass=added_mass, contype=0, conaffinity=0)
+        loaded, body = spec.compile(), m.body(LOADED_BODY).id
+        for field in ("body_mass", "body_ipos", "body_iquat", "body_inertia"):
+            getattr(out, field)[body] = getattr(loaded, field)[body]
+        out.stat.meaninertia = loaded.stat.meaninertia
+        mujoco.mj_setConst(out, mujoco.MjData(out))
     tilt, g = np.deg2rad(tilt_deg), float(-m.opt.gravity[2])
     out.opt.gravity[:] = g * np.array([0.0, -np.sin(tilt), -np.cos(tilt)])
     return out
