@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(PY) -m mjx_biped.anneal --chains 64
 
-## online: online training in MJX physics (--physics native: MuJoCo's C engine, faster on a CPU), frontal leg raise,
+## online: online training in physics (native MuJoCo on a CPU, MJX on an accelerator: --physics), frontal leg raise,
 ## clean / 1 deg tilt / +4.189 kg
 online: $(STAMP)
 	$(PY) -m mjx_biped.online --motion frontal

@@ -40,10 +40,8 @@ class OnlineConfig(JsonConfig):
                               help="kg of the 0.1 m sphere on the right forearm of the loaded group; "
                                    "0 = no loaded group")
     seed: int = like(RunConfig, "seed", 0)
-    # mjx by default until the engines learn the same: natively the loaded group falls (README, "Online").
-    physics: str = param("mjx", choices=physics.BACKENDS,
-                         help="physics backend: mjx, native MuJoCo (C, called from the compiled loop; faster on a "
-                              "CPU, but its loaded robots fall where MJX's complete: not yet explained), or auto "
+    physics: str = param("auto", choices=physics.BACKENDS,
+                         help="physics backend: native MuJoCo (C, called from the compiled loop), mjx, or auto "
                               "(native where JAX runs on the CPU, mjx on an accelerator); config.json keeps "
                               "the one chosen")
     delta_c: float = param(DELTA_C, symbol="Δc", group="controller", low=0.0, low_open=True,
