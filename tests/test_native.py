@@ -212,6 +212,45 @@ def test_native_and_mjx_agree_over_2000_cycles():
         assert err <= tol, f"{name}: {err:.2e} > {tol:.0e}"
 
 
+CHUNKED = """
+from mjx_biped.engine import devices
+devices.use_cpu_cores(2)
+import jax, jax.numpy as jnp, numpy as np
+from mjx_biped.engine import runner
+from mjx_biped.robot import model, native, perturbation
+from mjx_biped.tasks.online import physics
+m, n = model.load(), 2 * (physics.chunk_robots(native.Stepper(model.load()).nstate) + 22)  # 2 chunks per device
+nat = physics.make_native(m)
+p = perturbation.make(np.zeros(n), np.where(np.arange(n) % 2, perturbation.PAPER_ADDED_MASS, 0.0))
+ctrl = jnp.zeros((n, m.nu)).at[:, 0].set(jnp.linspace(0.0, 0.1, n))
+d0 = jax.jit(jax.vmap(nat.init))(p)
+
+def block(state, inputs, k):
+    step = jax.vmap(lambda d, c, pp: nat.step(d, c, pp)[0])
+    return jax.lax.scan(lambda d, _: (step(d, *inputs), None), state, None, length=k)[0], jnp.zeros((1, n))
+
+d = runner.make_batch(block, axis=0, inputs_axis=0, check_vma=False).run(d0, (ctrl, p), 3)[0]
+assert len(jax.local_devices()) == 2
+stepper = native.Stepper(m)
+state, warm = (np.asarray(x).view(np.float64) for x in (d0.state, d0.warmstart))
+tilt, mass = np.asarray(p.tilt), np.asarray(p.added_mass)
+for _ in range(3):
+    state, warm, _, _ = stepper.step(tilt, mass, state, warm, np.asarray(ctrl, np.float64))
+np.testing.assert_array_equal(np.asarray(d.state).view(np.float64), state)
+print("ok", n)
+"""
+
+
+def test_a_large_batch_is_stepped_in_chunks_on_two_devices():
+    """Over ``chunk_robots`` robots per device, each cycle calls back per chunk: no deadlock (a larger operand
+    hung both devices, physics.ASYNC_COPY_BYTES), and the states are ``Stepper``'s to the bit."""
+    env_vars = {**os.environ, "PYTHONPATH": str(pathlib.Path(__file__).resolve().parents[1])}
+    env_vars.pop("XLA_FLAGS", None)
+    out = subprocess.run([sys.executable, "-c", CHUNKED], capture_output=True, text=True, timeout=240, env=env_vars)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.splitlines()[-1].startswith("ok ")
+
+
 def test_256_robots_finish_in_a_subprocess(tmp_path):
     """256 native robots on the CLI's devices: the run ends (MJX at this size once hung, DESIGN.md §4)."""
     cmd = [sys.executable, "-m", "mjx_biped.online", "--chains", "128", "--added-mass", "0",  # 2 groups of 128

@@ -10,8 +10,9 @@ reads both the same way), for a ``Perturbation`` ``p``; the environment
 - ``native``: ``data`` is a ``NativeData``: MuJoCo's float64 full-physics state
   and warm start, kept bit for bit as ``uint32`` pairs (JAX runs in float32),
   with the float32 sensordata and qpos of the last step.  ``step`` is a
-  ``jax.pure_callback`` with ``vmap_method="broadcast_all"``, so the ``vmap``ped
-  step makes one host call per control cycle with the whole batch ``[R, ...]``,
+  ``jax.pure_callback`` whose batching rule (``custom_vmap``) hands it the batch
+  ``[R, ...]`` in chunks of at most ``chunk_robots`` (278 robots: larger operands
+  deadlock two devices, ``ASYNC_COPY_BYTES``): one host call per chunk and cycle,
   which ``native.Stepper`` steps in MuJoCo's thread pool (``mujoco.rollout``).
   The loop stays one ``lax.scan`` over cycles, and nothing lives on the host
   between calls but the compiled models, so checkpoints and ``--resume`` are exact.
@@ -113,8 +114,21 @@ def native_threads() -> int:
     return max(1, (os.cpu_count() or 1) // len(jax.local_devices()))
 
 
+# jax.pure_callback hands the callback its operands as arrays put on CPU device 0, and PjRt's CPU client copies
+# a host buffer of this size or more asynchronously, on the XLA CPU thread pool (one thread per core).  With
+# one device per core each device's step waits inside its callback for that copy while the callbacks hold
+# every pool thread: the 2-device native loop deadlocked once a device's state operand reached it (a bare
+# pure_callback in a 2-device shard_map: 97.7 KiB per device runs, 101.6 KiB hangs; 1,024 robots did).
+ASYNC_COPY_BYTES = 100 * 1024
+
+
+def chunk_robots(nstate: int) -> int:
+    """Robots per host call: the largest batch whose float64 state operand stays under ``ASYNC_COPY_BYTES``."""
+    return max(1, (ASYNC_COPY_BYTES - 1) // (8 * nstate))
+
+
 def make_native(m: mujoco.MjModel, threads: int | None = None) -> Physics:
-    """Native MuJoCo through ``native.Stepper``, one host call per batched step."""
+    """Native MuJoCo through ``native.Stepper``, one host call per chunk of a batched step."""
     stepper = native.Stepper(m, native_threads() if threads is None else threads)
     qpos = slice(1, 1 + m.nq)  # in the state vector (time, qpos, qvel)
     shape = NativeData(state=jax.ShapeDtypeStruct((2 * stepper.nstate,), jnp.uint32),
@@ -140,9 +154,27 @@ def make_native(m: mujoco.MjModel, threads: int | None = None) -> Physics:
     def init(p: Perturbation) -> NativeData:
         return jax.pure_callback(host_init, shape, p.tilt, p.added_mass, vmap_method="broadcast_all")
 
+    chunk = chunk_robots(stepper.nstate)
+
+    def call(lead: tuple[int, ...], *args):
+        out = (jax.tree.map(lambda s: jax.ShapeDtypeStruct((*lead, *s.shape), s.dtype), shape),
+               jax.ShapeDtypeStruct(lead, jnp.bool_))
+        return jax.pure_callback(host_step, out, *args, vmap_method="broadcast_all")
+
+    @jax.custom_batching.custom_vmap
+    def native_step(tilt, added_mass, state, warm, ctrl):
+        return call((), tilt, added_mass, state, warm, ctrl)
+
+    @native_step.def_vmap
+    def native_step_batched(size, is_batched, *args):
+        """One host call per chunk of at most ``chunk`` robots (``chunk_robots``)."""
+        args = [x if b else jnp.broadcast_to(x, (size, *x.shape)) for x, b in zip(args, is_batched)]
+        parts = [call((min(chunk, size - i),), *(x[i:i + chunk] for x in args)) for i in range(0, size, chunk)]
+        out = jax.tree.map(lambda *x: jnp.concatenate(x), *parts)
+        return out, jax.tree.map(lambda _: True, out)
+
     def step(d: NativeData, ctrl: jax.Array, p: Perturbation) -> tuple[NativeData, jax.Array]:
-        new, finite = jax.pure_callback(host_step, (shape, jax.ShapeDtypeStruct((), jnp.bool_)), p.tilt,
-                                        p.added_mass, d.state, d.warmstart, ctrl, vmap_method="broadcast_all")
+        new, finite = native_step(p.tilt, p.added_mass, d.state, d.warmstart, ctrl)
         return _keep_finite(new, d, finite), finite
 
     g = float(-m.opt.gravity[2])
