@@ -196,7 +196,7 @@ def test_native_and_mjx_agree_over_2000_cycles():
 
     Tolerances: MJX runs float32 with Newton 4 iterations / 8 line searches, which never meets the
     solver's tolerance (DESIGN.md §4), against MuJoCo's float64; the two drift apart by rounding and
-    the unconverged solves only.  Measured over these 2,000 cycles: root 0.27 mm, joints 0.52 mrad,
+    the unconverged solves only.  Measured over these 2,000 cycles: root 0.27 mm, joints 0.49 mrad,
     COM 0.10 mm; the bounds are 4x that (1 mm, 2 mrad, 0.5 mm), well under what separates a robot
     that stands from one that falls (the COM's 85 mm margin, a 150 mm drop of the root).
     """
