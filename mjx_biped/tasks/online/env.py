@@ -216,8 +216,9 @@ def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
     """Builds (once per controller) the online loop over robots; the motion comes with the ``Settings``.
 
     The robots (and their settings) are sharded over the local devices; with
-    MJX a device runs them in blocks of ``controller.robot_block``, natively a
-    device's whole share is one host call per cycle (``physics.py``).
+    MJX a device runs them in blocks of ``controller.robot_block`` (on a CPU, a
+    batch of more than one block per device on one device), natively a device's
+    share is one host call per chunk and cycle (``physics.py``).
     """
     env = Env.of(controller, model.load() if m is None else m)
     batched_step, batched_record = jax.vmap(env.step), jax.vmap(env.record)
@@ -232,12 +233,18 @@ def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
 
         return jax.lax.scan(outer, robots, None, length=n_cycles // controller.record_every)
 
-    block = controller.robot_block if env.physics.name == "mjx" else None
+    mjx = env.physics.name == "mjx"
+    block = controller.robot_block if mjx else None
     batch = runner.make_batch(run_block, axis=0, inputs_axis=0, block=block, check_vma=False)
+    # MJX on several CPU devices hangs once a device runs more than one block (256 robots on 2): the batched
+    # Cholesky of its Newton solver (LAPACK) waits for batch tasks on XLA's CPU pool, which the devices fill
+    # (README, "Online"); such batches run on one device.
+    one = runner.make_batch(run_block, axis=0, inputs_axis=0, block=block, max_devices=1, check_vma=False)
+    crowded = lambda n: mjx and jax.default_backend() == "cpu" and n > block * len(jax.local_devices()) > block
 
     def run(robots: Robot, settings: Settings, n_cycles: int):
         if n_cycles % controller.record_every:
             raise ValueError(f"n_cycles must be a multiple of record_every={controller.record_every}")
-        return batch.run(robots, settings, n_cycles)
+        return (one if crowded(robots.cycle.shape[0]) else batch).run(robots, settings, n_cycles)
 
     return Online(init=jax.jit(jax.vmap(env.init)), run=run, step=env.step, energy=env.energy, outputs=env.outputs)
