@@ -74,8 +74,8 @@ class Controller:
       hidden: hidden widths of each joint network (44 → hidden → 1).
       k: K, proposals per SA epoch.
       record_every: cycles between two trajectory samples.
-      robot_block: a device runs its robots in blocks of this many (MJX with
-        two host devices deadlocks at batches of 256, DESIGN.md §4).
+      robot_block: a device runs its robots in blocks of this many (MJX; on a CPU,
+        ``env.make`` runs more than one block per device on one device: two hang).
       buffer_size: Algorithm 4 pairs kept per robot (a ring).
       height_drop: a root this far (m) below its start has fallen.
       min_support_load: share of the body weight below which the left foot has lost contact.
