@@ -20,7 +20,7 @@ from mujoco import mjx
 from test_balance import CHUNK, CONFIG
 
 from mjx_biped.cli import online as online_cli
-from mjx_biped.robot import native, perturbation
+from mjx_biped.robot import model, native, perturbation
 from mjx_biped.tasks.online import env, physics, task, training
 
 NATIVE = dataclasses.replace(CONFIG, physics="native")
@@ -28,23 +28,57 @@ pytestmark = pytest.mark.timeout(900)
 
 
 def test_stepper_follows_mj_step(mj_model):
-    """Rollout's steps with the carried warm start are MuJoCo's own steps (a solver tolerance apart)."""
+    """Rollout's steps with the carried warm start are MuJoCo's own steps (a solver tolerance apart), for every
+    perturbation: clean, tilted and loaded robots in one batch, each against ``mj_step`` on its own model and data.
+
+    (The pool's ``MjData`` are made for the nominal model: a perturbed model of another structure, as the
+    loaded one once was with the sphere as an extra geom, steps wrong without any error from ``rollout``.)
+    """
     stepper = native.Stepper(mj_model, threads=2)
-    state, warm, _ = stepper.initial(np.zeros(2), np.zeros(2))
-    d = mujoco.MjData(mj_model)
-    mujoco.mj_forward(mj_model, d)
-    ctrl = np.zeros((2, mj_model.nu))
-    ctrl[:, 0] = 0.05  # a set-point away from the pose, so the robot moves
-    d.ctrl[:] = ctrl[0]
+    tilt = np.array([0.0, perturbation.PAPER_TILT, 0.0])
+    mass = np.array([0.0, 0.0, perturbation.PAPER_ADDED_MASS])
+    state, warm, _ = stepper.initial(tilt, mass)
+    refs = [(m, mujoco.MjData(m)) for m in stepper.models(tilt, mass)]
+    ctrl = np.zeros((3, mj_model.nu))
+    ctrl[:, 0] = 0.05  # a set-point away from the pose, so the robots move
+    for m, d in refs:
+        mujoco.mj_forward(m, d)
+        d.ctrl[:] = ctrl[0]
     for _ in range(200):
-        state, warm, sensordata, ok = stepper.step(np.zeros(2), np.zeros(2), state, warm, ctrl)
-        mujoco.mj_step(mj_model, d)
+        state, warm, sensordata, ok = stepper.step(tilt, mass, state, warm, ctrl)
+        for m, d in refs:
+            mujoco.mj_step(m, d)
     assert ok.all()
-    ref = np.empty(stepper.nstate)
-    mujoco.mj_getState(mj_model, d, ref, native.FULLPHYSICS)
-    np.testing.assert_allclose(state, np.stack([ref, ref]), atol=1e-9)
-    np.testing.assert_allclose(warm[0], d.qacc_warmstart, atol=1e-6)
-    assert np.abs(state[0, 1:1 + mj_model.nq] - mj_model.qpos0).max() > 1e-3  # it moved
+    ref = np.empty((3, stepper.nstate))
+    for i, (m, d) in enumerate(refs):
+        mujoco.mj_getState(m, d, ref[i], native.FULLPHYSICS)
+        np.testing.assert_allclose(warm[i], d.qacc_warmstart, atol=1e-6)
+        np.testing.assert_allclose(sensordata[i], d.sensordata, atol=1e-6)
+    np.testing.assert_allclose(state, ref, atol=1e-9)
+    assert np.abs(state[:, 1:1 + mj_model.nq] - mj_model.qpos0).max() > 1e-3  # they moved
+    assert np.abs(state[2] - state[0]).max() > 1e-4  # and the load changed how
+
+
+def test_loaded_model_is_the_compiled_sphere(mj_model):
+    """The native loaded model: the nominal structure, with what MuJoCo's compiler makes of the MJCF plus the sphere."""
+    spec = mujoco.MjSpec.from_file(str(model.MODEL_PATH))
+    spec.body(model.LOADED_BODY).add_geom(
+        type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[model.SPHERE_RADIUS, 0, 0],
+        pos=mj_model.site(model.LOAD_SITE).pos, mass=perturbation.PAPER_ADDED_MASS, contype=0, conaffinity=0)
+    compiled = spec.compile()
+    loaded = perturbation.native(mj_model, 0.0, perturbation.PAPER_ADDED_MASS)
+    assert loaded.ngeom == mj_model.ngeom and compiled.ngeom == mj_model.ngeom + 1
+    for field in ("body_mass", "body_ipos", "body_iquat", "body_inertia", "body_subtreemass", "body_invweight0",
+                  "dof_invweight0", "dof_M0", "actuator_acc0"):
+        np.testing.assert_allclose(getattr(loaded, field), getattr(compiled, field), rtol=1e-12, atol=1e-12,
+                                   err_msg=field)
+    assert loaded.stat.meaninertia == compiled.stat.meaninertia
+    assert np.abs(loaded.body_invweight0 - mj_model.body_invweight0).max() > 1.0  # recomputed, not nominal
+    # MJX's overrides (masses only) give the same mass fields; it keeps the nominal invweight0 (perturbation.py).
+    mx = perturbation.Overrides.of(mj_model).apply(mjx.put_model(mj_model, impl="jax"),
+                                                   perturbation.make(0.0, perturbation.PAPER_ADDED_MASS))
+    for field in ("body_mass", "body_ipos", "body_inertia", "body_subtreemass"):
+        np.testing.assert_allclose(getattr(mx, field), getattr(loaded, field), rtol=1e-6, atol=1e-6, err_msg=field)
 
 
 def test_perturbed_models_and_divergence(mj_model):
@@ -162,7 +196,7 @@ def test_native_and_mjx_agree_over_2000_cycles():
 
     Tolerances: MJX runs float32 with Newton 4 iterations / 8 line searches, which never meets the
     solver's tolerance (DESIGN.md §4), against MuJoCo's float64; the two drift apart by rounding and
-    the unconverged solves only.  Measured over these 2,000 cycles: root 0.27 mm, joints 0.52 mrad,
+    the unconverged solves only.  Measured over these 2,000 cycles: root 0.27 mm, joints 0.49 mrad,
     COM 0.10 mm; the bounds are 4x that (1 mm, 2 mrad, 0.5 mm), well under what separates a robot
     that stands from one that falls (the COM's 85 mm margin, a 150 mm drop of the root).
     """
@@ -176,6 +210,45 @@ def test_native_and_mjx_agree_over_2000_cycles():
                             ("joints", a.joints, b.joints, 2e-3), ("COM", a.com, b.com, 5e-4)):
         err = np.abs(np.where(run, x - y, 0.0)).max()
         assert err <= tol, f"{name}: {err:.2e} > {tol:.0e}"
+
+
+CHUNKED = """
+from mjx_biped.engine import devices
+devices.use_cpu_cores(2)
+import jax, jax.numpy as jnp, numpy as np
+from mjx_biped.engine import runner
+from mjx_biped.robot import model, native, perturbation
+from mjx_biped.tasks.online import physics
+m, n = model.load(), 2 * (physics.chunk_robots(native.Stepper(model.load()).nstate) + 22)  # 2 chunks per device
+nat = physics.make_native(m)
+p = perturbation.make(np.zeros(n), np.where(np.arange(n) % 2, perturbation.PAPER_ADDED_MASS, 0.0))
+ctrl = jnp.zeros((n, m.nu)).at[:, 0].set(jnp.linspace(0.0, 0.1, n))
+d0 = jax.jit(jax.vmap(nat.init))(p)
+
+def block(state, inputs, k):
+    step = jax.vmap(lambda d, c, pp: nat.step(d, c, pp)[0])
+    return jax.lax.scan(lambda d, _: (step(d, *inputs), None), state, None, length=k)[0], jnp.zeros((1, n))
+
+d = runner.make_batch(block, axis=0, inputs_axis=0, check_vma=False).run(d0, (ctrl, p), 3)[0]
+assert len(jax.local_devices()) == 2
+stepper = native.Stepper(m)
+state, warm = (np.asarray(x).view(np.float64) for x in (d0.state, d0.warmstart))
+tilt, mass = np.asarray(p.tilt), np.asarray(p.added_mass)
+for _ in range(3):
+    state, warm, _, _ = stepper.step(tilt, mass, state, warm, np.asarray(ctrl, np.float64))
+np.testing.assert_array_equal(np.asarray(d.state).view(np.float64), state)
+print("ok", n)
+"""
+
+
+def test_a_large_batch_is_stepped_in_chunks_on_two_devices():
+    """Over ``chunk_robots`` robots per device, each cycle calls back per chunk: no deadlock (a larger operand
+    hung both devices, physics.ASYNC_COPY_BYTES), and the states are ``Stepper``'s to the bit."""
+    env_vars = {**os.environ, "PYTHONPATH": str(pathlib.Path(__file__).resolve().parents[1])}
+    env_vars.pop("XLA_FLAGS", None)
+    out = subprocess.run([sys.executable, "-c", CHUNKED], capture_output=True, text=True, timeout=240, env=env_vars)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.splitlines()[-1].startswith("ok ")
 
 
 def test_256_robots_finish_in_a_subprocess(tmp_path):
