@@ -217,3 +217,43 @@ def test_auto_t0_accepts_the_target_share_of_worse_moves_at_the_start(offline_ru
     worse = int(np.sum(info.worse))
     rate = np.sum(info.worse_accepted) / worse
     assert worse > 500 and abs(rate - target) < 0.05, (rate, worse)
+
+
+def reference_chain(params, key, settings, k, b, n_epochs):
+    """Algorithm 2 as a plain loop, in rounds of ``b`` proposals from the same state (the first accepted taken)."""
+    t, task, params = float(settings.schedule.t0[0]), settings.task[0], jnp.asarray(params)
+    e, accepted = quadratic(params, task), 0
+    for epoch in range(n_epochs):
+        idx, steps, u = sa.draws(sa.Config(P, k=k), jax.random.fold_in(key, epoch), settings.limits_v[0], k)
+        for r in range(0, k, b):
+            for j in range(r, r + b):
+                new = params.at[idx[j]].add(steps[j])
+                if sa.metropolis(u[j], quadratic(new, task) - e, t):
+                    params, e, accepted = new, quadratic(new, task), accepted + 1
+                    break
+    return np.asarray(params), accepted
+
+
+@pytest.mark.parametrize("b,t0", [(1, 0.3), (4, 0.3), (4, 0.0)])
+def test_speculative_rounds_equal_a_plain_loop(b, t0):
+    """B = 1 is the sequential chain; B = 4 takes the first accepted of each round (at T = 0: the first improvement)."""
+    runner = sa.make_runner(sa.make_kernel(sa.Config(P, k=8, speculative=b), quadratic))
+    settings = settings_for(t0=t0, limits_v=(-1.0, 1.0), task=0.7)  # few moves from 1 improve
+    s0 = start(runner, settings, 4)
+    state, _ = runner.run(s0, settings, n_epochs=3)
+    for c in range(4):
+        params, accepted = reference_chain(s0.params[0, c], s0.key[0, c], settings, 8, b, 3)
+        np.testing.assert_allclose(np.asarray(state.params)[0, c], params, rtol=1e-6, atol=1e-6)
+        assert int(state.accepted[0, c]) == accepted
+    assert 0 < int(state.accepted.sum()) < 3 * 8 * 4 // b  # some rounds accept, not all
+
+
+def test_adaptive_scale_settles_where_acceptance_is_the_target():
+    """Every move of ``linear`` costs ΔE = v_scale · 0.1: acceptance exp(−ΔE / T) = a* at v_scale = −T ln a* / 0.1."""
+    target, t = 0.5, 0.1
+    runner = sa.make_runner(sa.make_kernel(sa.Config(P, k=50, adapt_acceptance=target), linear))
+    settings = settings_for(t0=t, limits_v=(0.1, 0.1))
+    state, info = runner.run(start(runner, settings, 16), settings, n_epochs=60)
+    want = -t * np.log(target) / 0.1
+    assert abs(np.log(np.median(np.asarray(state.v_scale)) / want)) < 0.15
+    assert abs(np.mean(np.asarray(info.accepted)[-20:]) / 50 - target) < 0.05

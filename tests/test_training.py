@@ -166,6 +166,9 @@ def run_cli(capsys, *args):
     (["--floor-weight", "-1"], "--floor-weight"),
     (["--range-weight", "inf"], "--range-weight"),
     (["--posture-weight", "nan"], "--posture-weight"),
+    (["--speculative", "3"], "--speculative"),  # K = 100
+    (["--speculative", "0"], "--speculative"),
+    (["--adapt-acceptance", "1"], "--adapt-acceptance"),
 ])
 def test_bad_values_exit_2_with_one_line(capsys, tmp_path, args, needle):
     code, err = run_cli(capsys, "--run-dir", str(tmp_path / "new"), *args)

@@ -43,17 +43,29 @@ class Config:
       k: K, proposals per epoch (paper: 100).
       proposal_size: parameters perturbed by one proposal: 1 (the paper) or
         more (the block proposal; distinct parameters).
+      speculative: B, proposals evaluated at once from the same state; the
+        first accepted one is taken and the rest of the round discarded
+        (speculative moves): an epoch is K / B rounds of B.  B = 1 is the
+        sequential chain of the paper; B must divide K.
+      adapt_acceptance: a target acceptance share a* of proposals; > 0 adapts
+        each chain's proposal scale after every epoch (``adapt_scale``); 0 = off.
     """
 
     n_params: int
     k: int = 100
     proposal_size: int = 1
+    speculative: int = 1
+    adapt_acceptance: float = 0.0
 
     def __post_init__(self):
         if self.n_params < 1 or self.k < 1:
             raise ValueError("n_params and K must be positive")
         if not 1 <= self.proposal_size <= self.n_params:
             raise ValueError(f"proposal_size must be in [1, {self.n_params}], got {self.proposal_size}")
+        if self.speculative < 1 or self.k % self.speculative:
+            raise ValueError(f"speculative B must be a positive divisor of K = {self.k}, got {self.speculative}")
+        if not 0.0 <= self.adapt_acceptance < 1.0:
+            raise ValueError(f"adapt_acceptance must be in [0, 1), got {self.adapt_acceptance}")
 
 
 class Settings(NamedTuple):
@@ -91,6 +103,8 @@ class ChainState(NamedTuple):
       t_scale: the factor on the schedule's T for this chain (its rung on a
         replica-exchange ladder, ``mjx_biped.engine.exchange``); 1 (from ``init``)
         runs the chain at the schedule's T.
+      v_scale: the factor on LimitsV for this chain's proposal steps; 1 from
+        ``init``, adapted by ``adapt_scale`` where ``Config.adapt_acceptance`` > 0.
     """
 
     params: jax.Array
@@ -105,6 +119,7 @@ class ChainState(NamedTuple):
     worse: jax.Array
     worse_accepted: jax.Array
     t_scale: jax.Array
+    v_scale: jax.Array
 
 
 class EpochInfo(NamedTuple):
@@ -179,6 +194,7 @@ def init_chain(energy: Energy, key: jax.Array, params0: jax.Array, settings: Set
         temperature=temperature(zero, settings.schedule), epoch=zero, key=key,
         converged_epoch=jnp.where(e0 <= settings.target_energy, zero, jnp.int32(-1)),
         accepted=zero, worse=zero, worse_accepted=zero, t_scale=jnp.ones((), e0.dtype),
+        v_scale=jnp.ones((), e0.dtype),
     )
 
 
@@ -195,31 +211,64 @@ def draws(config: Config, key: jax.Array, limits_v: jax.Array, k: int) -> tuple[
     return idx, step, jax.random.uniform(key_accept, (k,))
 
 
+ADAPT_GAIN = 2.0  # log-scale change per unit of acceptance error, per epoch
+V_SCALE_RANGE = (1e-4, 10.0)  # the adapted factor on LimitsV stays within these
+
+
+def adapt_scale(v_scale: jax.Array, rate: jax.Array, target: float) -> jax.Array:
+    """The next epoch's factor s on LimitsV: ``s · exp(ADAPT_GAIN · (rate − a*))``, clipped to ``V_SCALE_RANGE``.
+
+    Adaptive SA's step control (Corana et al. 1987, multiplicative): an epoch
+    that accepts more than a* proposals widens the steps, one that accepts
+    fewer narrows them, so the scale settles where the acceptance is a*.
+    """
+    return jnp.clip(v_scale * jnp.exp(ADAPT_GAIN * (rate - target)), *V_SCALE_RANGE).astype(v_scale.dtype)
+
+
+def proposal_round(incremental: Incremental, t: jax.Array, task: Any, carry: tuple, draw: tuple) -> tuple:
+    """One round of B proposals ``draw = (idx [B, n], step [B, n], u [B])`` from the same state (``lax.scan`` body).
+
+    All B are evaluated from ``carry``'s parameters (vmapped, the fast path
+    where given); the first one accepted by ``metropolis`` is taken and those
+    after it are discarded, uncounted: while rejections dominate, exactly the
+    sequential chain; B = 1 is the sequential chain.  Returns the carry
+    ``(params, E, cache, best_params, best_E)`` and (accepted, worse, worse
+    accepted, proposals counted) of the round.
+    """
+    params, e, cache, best_params, best_e = carry
+    idx, delta_params, u = draw
+    e_new, cache_new = jax.vmap(lambda i, d: incremental.propose(cache, params, i, d, task))(idx, delta_params)
+    delta = e_new - e  # [B]
+    accept = metropolis(u, delta, t)
+    first = jnp.argmax(accept)  # the first accepted; 0 where none is
+    taken = accept[first]
+    counted = jnp.arange(accept.shape[0]) <= jnp.where(taken, first, accept.shape[0] - 1)
+    params = params.at[idx[first]].add(jnp.where(taken, delta_params[first], 0.0))
+    e = jnp.where(taken, e_new[first], e)
+    cache = jax.tree.map(lambda new, old: jnp.where(taken, new[first], old), cache_new, cache)
+    better = e < best_e
+    best_params = jnp.where(better, params, best_params)
+    best_e = jnp.where(better, e, best_e)
+    worse = delta > 0
+    return (params, e, cache, best_params, best_e), (taken, jnp.sum(worse & counted), taken & worse[first],
+                                                     jnp.sum(counted))
+
+
 def run_epoch(config: Config, incremental: Incremental, state: ChainState, settings: Settings
               ) -> tuple[ChainState, EpochInfo]:
-    """One epoch of one chain: K proposals at the epoch's T, each accepted by ``metropolis`` (``Kernel.step``)."""
+    """One epoch of one chain: K proposals at the epoch's T in rounds of B (``proposal_round``) (``Kernel.step``)."""
     t = temperature(state.epoch, settings.schedule) * state.t_scale
-
-    def proposal(carry, draw):
-        params, e, cache, best_params, best_e = carry
-        idx, delta_params, u = draw
-        e_new, cache_new = incremental.propose(cache, params, idx, delta_params, settings.task)
-        delta = e_new - e
-        accept = metropolis(u, delta, t)
-        params = params.at[idx].add(jnp.where(accept, delta_params, 0.0))
-        e = jnp.where(accept, e_new, e)
-        cache = jax.tree.map(lambda new, old: jnp.where(accept, new, old), cache_new, cache)
-        better = e < best_e
-        best_params = jnp.where(better, params, best_params)
-        best_e = jnp.where(better, e, best_e)
-        worse = delta > 0
-        return (params, e, cache, best_params, best_e), (accept, worse, accept & worse)
-
-    epoch_draws = draws(config, jax.random.fold_in(state.key, state.epoch), settings.limits_v, config.k)
+    b = config.speculative
+    epoch_draws = draws(config, jax.random.fold_in(state.key, state.epoch), settings.limits_v * state.v_scale, config.k)
+    epoch_draws = jax.tree.map(lambda x: x.reshape(config.k // b, b, *x.shape[1:]), epoch_draws)  # [K / B, B, ...]
     e0, cache0 = incremental.prepare(state.params, settings.task)
     carry = (state.params, e0, cache0, state.best_params, state.best_energy)
-    (params, e, _, best_params, best_e), (acc, worse, worse_acc) = jax.lax.scan(proposal, carry, epoch_draws)
-    n_acc, n_worse, n_worse_acc = (jnp.sum(x, dtype=jnp.int32) for x in (acc, worse, worse_acc))
+    round_fn = functools.partial(proposal_round, incremental, t, settings.task)
+    (params, e, _, best_params, best_e), (acc, worse, worse_acc, counted) = jax.lax.scan(round_fn, carry, epoch_draws)
+    n_acc, n_worse, n_worse_acc, n_counted = (jnp.sum(x, dtype=jnp.int32) for x in (acc, worse, worse_acc, counted))
+    v_scale = state.v_scale
+    if config.adapt_acceptance > 0:
+        v_scale = adapt_scale(v_scale, n_acc / n_counted, config.adapt_acceptance)
     epoch = state.epoch + 1
     newly = (state.converged_epoch < 0) & (best_e <= settings.target_energy)
     new_state = ChainState(
@@ -227,7 +276,7 @@ def run_epoch(config: Config, incremental: Incremental, state: ChainState, setti
         temperature=t, epoch=epoch, key=state.key,
         converged_epoch=jnp.where(newly, epoch, state.converged_epoch),
         accepted=state.accepted + n_acc, worse=state.worse + n_worse,
-        worse_accepted=state.worse_accepted + n_worse_acc, t_scale=state.t_scale,
+        worse_accepted=state.worse_accepted + n_worse_acc, t_scale=state.t_scale, v_scale=v_scale,
     )
     return new_state, EpochInfo(temperature=t, energy=e, best_energy=best_e, accepted=n_acc, worse=n_worse,
                                 worse_accepted=n_worse_acc)

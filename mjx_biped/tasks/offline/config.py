@@ -91,6 +91,13 @@ class RunConfig(JsonConfig):
                               help="Adam steps of one polish (S + 1 gradient evaluations per chain, counted)")
     polish_lr: float = param(0.01, group="beyond", metavar="LR", low=0.0, low_open=True,
                              help="Adam's learning rate in a polish")
+    speculative: int = param(1, group="beyond", metavar="B", low=1, note="1 = the sequential chain",
+                             help="speculative proposals: evaluate B proposals from the same state at once and take "
+                                  "the first accepted (the rest discarded); an epoch is K / B rounds, B must divide K")
+    adapt_acceptance: float = param(0.0, group="beyond", metavar="SHARE", low=0.0, high=1.0, high_open=True,
+                                    note="0 = off",
+                                    help="adaptive proposal scale: after each epoch, each chain's LimitsV is scaled by "
+                                         "exp(2 (acceptance - SHARE)) so its acceptance settles at SHARE (0: off)")
     t0_acceptance: float = param(
         0.0, flag="--auto-T0", group="beyond", metavar="SHARE", low=0.0, high=1.0, high_open=True, note="0 = off",
         help="choose T0 so that this share (e.g. 0.8) of worse proposals is accepted at the start, measured on "
@@ -118,6 +125,8 @@ class RunConfig(JsonConfig):
             raise ConfigError(f"--ladder-rungs {self.ladder_rungs} must divide --chains {self.chains}")
         if self.exchange_every and self.ladder_rungs < 2:
             raise ConfigError("--exchange-every needs a ladder: --ladder-rungs of 2 or more")
+        if self.k % self.speculative:
+            raise ConfigError(f"--speculative {self.speculative} must divide -K {self.k}")
 
     @property
     def task(self) -> objective.Task:
@@ -126,7 +135,8 @@ class RunConfig(JsonConfig):
     @property
     def engine(self) -> sa.Config:
         n = self.task.mlp.n_params
-        return sa.Config(n_params=n, k=self.k, proposal_size=min(self.k, n) if self.block else 1)
+        return sa.Config(n_params=n, k=self.k, proposal_size=min(self.k, n) if self.block else 1,
+                         speculative=self.speculative, adapt_acceptance=self.adapt_acceptance)
 
     def settings(self, t0: float | None = None) -> sa.Settings:
         """The traced hyperparameters, with a settings axis of 1.
