@@ -5,7 +5,9 @@ LimitsW ±2, every other row, Adam's included, in the default's ±0.5) and runs 
 call is run and thrown away, then the method restarts from its initial
 state and the clock starts).  Rows: the paper's settings, the CLI's
 converging default (``config.CONVERGING``: local polishing included), that
-default without the polish, greedy (T = 0), Adam at two learning rates,
+default without the polish, the default with each engine variant (adaptive
+proposal scale, speculative proposals) and with more of the time given to
+the polish, greedy (T = 0), Adam at two learning rates,
 and a plain NumPy single-chain SA (``benchmarks/offline.py``'s, one chain, the
 paper's energy only); evosax's ``SimulatedAnnealing`` where installed.  Per
 mark: median, interquartile range and best chain of the best energies; at the
@@ -13,6 +15,8 @@ last mark, the share of chains whose 50 output postures are all feasible.
 
     python benchmarks/walltime.py --write BENCHMARKS.md                  # 2, 10, 30, 90 s
     python benchmarks/walltime.py --seconds 2,10,30 --write BENCHMARKS.md  # shortened
+    python benchmarks/walltime.py --seconds 30,90 --energies paper --only "converging default (,Adam, lr 0.01" \
+        --section 90s --write BENCHMARKS.md  # a few rows to 90 s, in a section of their own
 """
 
 from __future__ import annotations
@@ -38,19 +42,21 @@ from mjx_biped.tasks.offline.config import CONVERGING
 
 from common import code_version, cpu_model, publish
 
-START, END = "<!-- walltime-bench:start -->", "<!-- walltime-bench:end -->"
+MARKER = "walltime-bench"
 CHAINS = 64
 CALL_EPOCHS = 20  # engine epochs per compiled call (2,000 proposals per chain)
 ADAM_CALL = 200  # Adam steps per compiled call
 
 
 class Stepper(NamedTuple):
-    """A method as ``init() -> state``, ``advance(state) -> state`` (one call), ``best(state) -> ([C], [C, P])``."""
+    """A method as ``init() -> state``, ``advance(state) -> state`` (one call), ``best(state) -> ([C], [C, P])``;
+    ``warm()`` compiles everything the clock will run (default: one call from ``init``)."""
 
     label: str
     init: Callable[[], Any]
     advance: Callable[[Any], Any]
     best: Callable[[Any], tuple[np.ndarray, np.ndarray | None]]
+    warm: Callable[[], Any] | None = None
 
 
 def log(msg: str) -> None:
@@ -67,7 +73,11 @@ def engine(label: str, cfg: training.RunConfig) -> Stepper:
         state = runner.run(state, settings, n_epochs=CALL_EPOCHS)[0]
         return state if hook is None else hook(state, int(np.asarray(state.epoch)[0, 0]))
 
-    return Stepper(label=label, init=lambda: training.start(cfg, runner)[1], advance=advance,
+    init = lambda: training.start(cfg, runner)[1]
+    rounds = np.lcm.reduce([n for n in (cfg.polish_every, cfg.exchange_every) if n] or [1])
+    # The compile of every between-chunk round (polish, swaps) too, however late its first epoch.
+    warm = lambda: advance(init()) if hook is None else hook(advance(init()), int(rounds))
+    return Stepper(label=label, init=init, advance=advance, warm=warm,
                    best=lambda s: (np.asarray(s.best_energy)[0], np.asarray(s.best_params)[0]))
 
 
@@ -95,7 +105,7 @@ def numpy_sa(cfg: training.RunConfig) -> Stepper:
 
 def race(stepper: Stepper, marks: tuple[float, ...]) -> dict[float, np.ndarray]:
     """Best energies ``[C]`` at each mark (s), compile excluded, and the best parameters at the last."""
-    jax.block_until_ready(stepper.advance(stepper.init()))  # compiles; thrown away
+    jax.block_until_ready(stepper.advance(stepper.init()) if stepper.warm is None else stepper.warm())  # thrown away
     state = stepper.init()
     jax.block_until_ready(state)
     out, t0 = {}, time.perf_counter()
@@ -107,19 +117,35 @@ def race(stepper: Stepper, marks: tuple[float, ...]) -> dict[float, np.ndarray]:
     return out
 
 
-def methods(energy: str) -> list[Stepper]:
+# The converging default with one change each: (row label, RunConfig changes).
+VARIANTS = (
+    ("without the polish", {"polish_every": 0}),
+    ("with the previous default's polish (100 steps every 100 epochs)", {"polish_every": 100, "polish_steps": 100}),
+    ("+ adaptive proposal scale, a* 0.85", {"adapt_acceptance": 0.85}),
+    ("+ adaptive proposal scale, a* 0.7", {"adapt_acceptance": 0.7}),
+    ("+ speculative proposals, B = 10", {"speculative": 10}),
+    ("polish-heavier: 500 steps every 10 epochs", {"polish_every": 10}),
+    ("polish-heavier: 2000 steps every 20 epochs", {"polish_steps": 2000}),
+)
+
+
+def methods(energy: str, only: tuple[str, ...] = ()) -> list[Stepper]:
+    """The rows (``only``: those whose label contains one of these strings; all where empty), built lazily."""
     paper = training.RunConfig(chains=CHAINS, energy=energy)
     default = training.RunConfig(**{**CONVERGING, "chains": CHAINS, "energy": energy})
-    out = [engine("SA, paper settings (T0 = 1000, LimitsW ±2, LimitsV ±0.5)", paper),
-           engine("SA, converging default (" + ", ".join(f"{k} {v}" for k, v in CONVERGING.items()) + ")", default),
-           engine("SA, converging default without the polish",
-                  training.RunConfig(**{**default.__dict__, "polish_every": 0})),
-           engine("greedy (T = 0, converging default's init and polish)",
-                  training.RunConfig(**{**default.__dict__, "greedy": True})),
-           adam("Adam, lr 0.01", default, 0.01), adam("Adam, lr 0.1", default, 0.1)]
+    variant = lambda changes: training.RunConfig(**{**default.__dict__, **changes})
+    rows = [("SA, paper settings (T0 = 1000, LimitsW ±2, LimitsV ±0.5)", lambda label: engine(label, paper)),
+            ("SA, converging default (" + ", ".join(f"{k} {v}" for k, v in CONVERGING.items()) + ")",
+             lambda label: engine(label, default))]
+    rows += [(f"SA, converging default {name}", lambda label, c=changes: engine(label, variant(c)))
+             for name, changes in VARIANTS]
+    rows += [("greedy (T = 0, converging default's init and polish)",
+              lambda label: engine(label, variant({"greedy": True}))),
+             ("Adam, lr 0.01", lambda label: adam(label, default, 0.01)),
+             ("Adam, lr 0.1", lambda label: adam(label, default, 0.1))]
     if energy == "paper":
-        out.append(numpy_sa(default))
-    return out
+        rows.append(("NumPy single-chain SA (converging default's schedule; 1 chain)", lambda label: numpy_sa(default)))
+    return [make(label) for label, make in rows if not only or any(o in label for o in only)]
 
 
 def feasible_share(cfg: training.RunConfig, params: np.ndarray | None) -> str:
@@ -135,41 +161,54 @@ def cell(x: np.ndarray) -> str:
     return f"{q50:.4f} [{q25:.4f}, {q75:.4f}] {np.min(x):.4f}"
 
 
-def measure(marks: tuple[float, ...]) -> dict[str, list[tuple[str, dict]]]:
+def measure(marks: tuple[float, ...], energies: tuple[str, ...] = ("paper", "feasible"),
+            only: tuple[str, ...] = ()) -> dict[str, list[tuple[str, dict]]]:
     results = {}
-    for energy in ("paper", "feasible"):
+    for energy in energies:
         cfg = training.RunConfig(chains=CHAINS, energy=energy)
-        results[energy] = [(m.label, race(m, marks)) for m in methods(energy)]
+        results[energy] = [(m.label, race(m, marks)) for m in methods(energy, only)]
         results[energy] = [(label, r, feasible_share(cfg, r[marks[-1]][1])) for label, r in results[energy]]
     return results
 
 
 def targets(results, marks) -> list[str]:
-    """The issue's targets, met / NOT met, at the last mark."""
-    last = marks[-1]
-    med = lambda rows, key: np.median(next(r for label, r, _ in rows if label.startswith(key))[last][0])
-    low = lambda rows, key: np.min(next(r for label, r, _ in rows if label.startswith(key))[last][0])
-    paper = results["paper"]
-    ours, ours_best = med(paper, "SA, converging default ("), low(paper, "SA, converging default (")
-    adam_med = min(med(paper, "Adam, lr 0.01"), med(paper, "Adam, lr 0.1"))
-    adam_best = min(low(paper, "Adam, lr 0.01"), low(paper, "Adam, lr 0.1"))
+    """The issue's targets, met / NOT met, at the last mark, for the energies and rows measured."""
+    last, ours, out = marks[-1], "SA, converging default (", []
     ok = lambda c: "met" if c else "NOT met"
-    feas = next(f for label, _, f in results["feasible"] if label.startswith("SA, converging default ("))
-    n_feas = int(feas.split("/")[0])
-    f_ours = med(results["feasible"], "SA, converging default (")
-    f_adam = min(med(results["feasible"], "Adam, lr 0.01"), med(results["feasible"], "Adam, lr 0.1"))
-    return [
-        f"- paper's energy, {last:g} s: the converging default's median {ours:.4f} ≤ 0.5 × Adam's best median {adam_med:.4f}: "
-        f"{ok(ours <= 0.5 * adam_med)}; our best chain {ours_best:.4f} ≤ Adam's {adam_best:.4f}: "
-        f"{ok(ours_best <= adam_best)}; evosax: not installed, not measured.",
-        f"- feasible energy, {last:g} s: chains with every posture feasible (converging default) {feas} ≥ 90 %: "
-        f"{ok(n_feas >= 0.9 * CHAINS)}; median {f_ours:.4f} ≤ Adam's best median {f_adam:.4f}: {ok(f_ours <= f_adam)}.",
-    ]
+
+    def finals(energy: str, key: str) -> list[tuple[np.ndarray, str]]:
+        return [(r[last][0], f) for label, r, f in results.get(energy, ()) if label.startswith(key)]
+
+    for energy in results:
+        sa_rows, adam_rows = finals(energy, ours), finals(energy, "Adam, lr ")
+        if not sa_rows or not adam_rows:
+            out.append(f"- {energy} energy, {last:g} s: the default or Adam not measured in this run.")
+            continue
+        (e, feas), = sa_rows
+        adam_med, adam_best = min(np.median(a) for a, _ in adam_rows), min(np.min(a) for a, _ in adam_rows)
+        if energy == "paper":
+            out.append(f"- paper's energy, {last:g} s: the converging default's median {np.median(e):.4f} ≤ 0.5 × "
+                       f"Adam's best median {adam_med:.4f}: {ok(np.median(e) <= 0.5 * adam_med)}; our best chain "
+                       f"{np.min(e):.4f} ≤ Adam's {adam_best:.4f}: {ok(np.min(e) <= adam_best)}; evosax: not "
+                       "installed, not measured.")
+        else:
+            n_feas = int(feas.split("/")[0])
+            out.append(f"- feasible energy, {last:g} s: chains with every posture feasible (converging default) "
+                       f"{feas} ≥ 90 %: {ok(n_feas >= 0.9 * CHAINS)}; median {np.median(e):.4f} ≤ Adam's best "
+                       f"median {adam_med:.4f}: {ok(np.median(e) <= adam_med)}.")
+    return out
 
 
-def render(results, marks, command: str, load: tuple[float, float]) -> str:
+def markers(section: str) -> tuple[str, str]:
+    name = MARKER + (f"-{section}" if section else "")
+    return f"<!-- {name}:start -->", f"<!-- {name}:end -->"
+
+
+def render(results, marks, command: str, load: tuple[float, float], section: str = "") -> str:
     head = " | ".join(f"{m:g} s: median [IQR] best" for m in marks)
-    lines = [START, "## Offline optimisers at equal wall time", "",
+    start, end = markers(section)
+    title = "## Offline optimisers at equal wall time" + (f" ({section})" if section else "")
+    lines = [start, title, "",
              f"Best energy of each of {CHAINS} chains (seed 0; the engine's init in each row's LimitsW: ±2 for the "
              "paper's row, ±0.5 for the others, Adam's and NumPy's included) after each wall time, "
              "compile excluded (a first compiled call is thrown away, then each method restarts); median "
@@ -186,21 +225,29 @@ def render(results, marks, command: str, load: tuple[float, float]) -> str:
               "shared with other jobs; timings are wall clock.",
               f"- machine: {cpu_model()}; jax {jax.__version__}; optax {optax.__version__}; code: {code_version()}; "
               f"date: {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M UTC}",
-              f"- command: `{command}`", END]
+              f"- command: `{command}`", end]
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python benchmarks/walltime.py", description=__doc__.splitlines()[0])
     p.add_argument("--seconds", default="2,10,30,90", help="wall-time marks (s), comma-separated")
-    p.add_argument("--write", metavar="FILE", help=f"replace the section between {START} and {END} in FILE")
+    p.add_argument("--energies", default="paper,feasible", help="energies, comma-separated (paper, feasible)")
+    p.add_argument("--only", default="", help="rows whose label contains one of these comma-separated strings")
+    p.add_argument("--section", default="", help=f"write <!-- {MARKER}-SECTION:start/end --> (default: the main one)")
+    p.add_argument("--write", metavar="FILE", help=f"replace the section between {' and '.join(markers(''))} in FILE")
     args = p.parse_args(argv)
     marks = tuple(sorted(float(x) for x in args.seconds.split(",")))
+    energies = tuple(e for e in args.energies.split(",") if e)
+    if not energies or not set(energies) <= {"paper", "feasible"}:
+        p.error(f"--energies must name paper and/or feasible, got {args.energies!r}")
+    only = tuple(o for o in args.only.split(",") if o)
     devices.use_cpu_cores()
     command = shlex.join(["python", *(sys.argv if argv is None else ["benchmarks/walltime.py", *argv])])
     t, load0 = time.perf_counter(), os.getloadavg()[0]
-    results = measure(marks)
-    return publish(render(results, marks, command, (load0, os.getloadavg()[0])), args.write, START, END, log, t)
+    results = measure(marks, energies, only)
+    return publish(render(results, marks, command, (load0, os.getloadavg()[0]), args.section), args.write,
+                   *markers(args.section), log, t)
 
 
 if __name__ == "__main__":

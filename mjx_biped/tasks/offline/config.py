@@ -157,8 +157,11 @@ class RunConfig(JsonConfig):
 # settings): the configuration measured to converge (README "Offline training"; 64 chains, 2-core machine,
 # 2000 epochs): T0 1e-4 and LimitsV ±0.2, 60/64 chains with all 50 postures stable; + a polish of 100
 # Adam steps every 100 epochs, 63/64 and 56/64 converged; + LimitsW ±0.5, 64/64 converged (median epoch 11,
-# median best energy 0.0016), so 1000 epochs are plenty.  The paper's settings: 0/64 converged.
-CONVERGING: dict = {"t0": 1e-4, "limits_w": (-0.5, 0.5), "limits_v": (-0.2, 0.2), "polish_every": 100}
+# median best energy 0.0016).  At equal wall time (benchmarks/walltime.py) more of the time in the polish wins:
+# 500 steps every 20 epochs, median best energy 0.0012 at 30 s against 0.0018 with 100 steps every 100 (load
+# ~9), and 300 epochs reach what 1000 do (median 0.00118 either way).  The paper's settings: 0/64 converged.
+CONVERGING: dict = {"t0": 1e-4, "limits_w": (-0.5, 0.5), "limits_v": (-0.2, 0.2), "polish_every": 20,
+                    "polish_steps": 500, "epochs": 300}
 
 
 def paper_differences(config: RunConfig) -> list[str]:
