@@ -91,6 +91,13 @@ class RunConfig(JsonConfig):
                               help="Adam steps of one polish (S + 1 gradient evaluations per chain, counted)")
     polish_lr: float = param(0.01, group="beyond", metavar="LR", low=0.0, low_open=True,
                              help="Adam's learning rate in a polish")
+    speculative: int = param(1, group="beyond", metavar="B", low=1, note="1 = the sequential chain",
+                             help="speculative proposals: evaluate B proposals from the same state at once and take "
+                                  "the first accepted (the rest discarded); an epoch is K / B rounds, B must divide K")
+    adapt_acceptance: float = param(0.0, group="beyond", metavar="SHARE", low=0.0, high=1.0, high_open=True,
+                                    note="0 = off",
+                                    help="adaptive proposal scale: after each epoch, each chain's LimitsV is scaled by "
+                                         "exp(2 (acceptance - SHARE)) so its acceptance settles at SHARE (0: off)")
     t0_acceptance: float = param(
         0.0, flag="--auto-T0", group="beyond", metavar="SHARE", low=0.0, high=1.0, high_open=True, note="0 = off",
         help="choose T0 so that this share (e.g. 0.8) of worse proposals is accepted at the start, measured on "
@@ -118,6 +125,8 @@ class RunConfig(JsonConfig):
             raise ConfigError(f"--ladder-rungs {self.ladder_rungs} must divide --chains {self.chains}")
         if self.exchange_every and self.ladder_rungs < 2:
             raise ConfigError("--exchange-every needs a ladder: --ladder-rungs of 2 or more")
+        if self.k % self.speculative:
+            raise ConfigError(f"--speculative {self.speculative} must divide -K {self.k}")
 
     @property
     def task(self) -> objective.Task:
@@ -126,7 +135,8 @@ class RunConfig(JsonConfig):
     @property
     def engine(self) -> sa.Config:
         n = self.task.mlp.n_params
-        return sa.Config(n_params=n, k=self.k, proposal_size=min(self.k, n) if self.block else 1)
+        return sa.Config(n_params=n, k=self.k, proposal_size=min(self.k, n) if self.block else 1,
+                         speculative=self.speculative, adapt_acceptance=self.adapt_acceptance)
 
     def settings(self, t0: float | None = None) -> sa.Settings:
         """The traced hyperparameters, with a settings axis of 1.
@@ -147,8 +157,11 @@ class RunConfig(JsonConfig):
 # settings): the configuration measured to converge (README "Offline training"; 64 chains, 2-core machine,
 # 2000 epochs): T0 1e-4 and LimitsV ±0.2, 60/64 chains with all 50 postures stable; + a polish of 100
 # Adam steps every 100 epochs, 63/64 and 56/64 converged; + LimitsW ±0.5, 64/64 converged (median epoch 11,
-# median best energy 0.0016), so 1000 epochs are plenty.  The paper's settings: 0/64 converged.
-CONVERGING: dict = {"t0": 1e-4, "limits_w": (-0.5, 0.5), "limits_v": (-0.2, 0.2), "polish_every": 100}
+# median best energy 0.0016).  At equal wall time (benchmarks/walltime.py) more of the time in the polish wins:
+# 500 steps every 20 epochs, median best energy 0.0012 at 30 s against 0.0018 with 100 steps every 100 (load
+# ~9), and 300 epochs reach what 1000 do (median 0.00118 either way).  The paper's settings: 0/64 converged.
+CONVERGING: dict = {"t0": 1e-4, "limits_w": (-0.5, 0.5), "limits_v": (-0.2, 0.2), "polish_every": 20,
+                    "polish_steps": 500, "epochs": 300}
 
 
 def paper_differences(config: RunConfig) -> list[str]:
