@@ -17,20 +17,21 @@ import sys
 
 import numpy as np
 
-from mjx_biped.cli.args import Parser, add_arguments
-from mjx_biped.engine import devices, sa
+from mjx_biped.cli.args import Parser, add_arguments, add_cluster_arguments, join_cluster
+from mjx_biped.engine import devices, distributed, sa
 from mjx_biped.runs import fields, rundir
 from mjx_biped.runs.checkpoint import CheckpointError
 from mjx_biped.tasks.offline import objective, training
 from mjx_biped.tasks.offline.config import CONVERGING, paper_differences
 
+PROG = "python -m mjx_biped.anneal"
 TITLES = {"run": "run", "sa": "annealing (paper symbols; the defaults shown are the paper's, which --paper runs)",
           "beyond": "beyond the paper"}
 
 
 def parser() -> argparse.ArgumentParser:
     p = Parser(
-        prog="python -m mjx_biped.anneal",
+        prog=PROG,
         description="Offline simulated-annealing training (Algorithm 2) of the 20-input/20-output MLP "
                     "on the paper's 50-posture frontal right-leg raise (Section 4.1). Energy (Eq. 3): "
                     "alpha*error_equal + beta*error_cm. Chains run vmapped in one compiled program; "
@@ -45,6 +46,7 @@ def parser() -> argparse.ArgumentParser:
     g.add_argument("--paper", action="store_true",
                    help="the paper's settings exactly (the defaults shown here); without it a fresh run starts from "
                         f"the project's converging default, {_preset_text()}; flags given override either")
+    add_cluster_arguments(p)
     return p
 
 
@@ -116,16 +118,32 @@ def summary_table(result: training.Result) -> str:
     return "\n".join(lines)
 
 
+def agreed_config(ns: argparse.Namespace, config_of) -> tuple:
+    """``config_of(ns)`` -> ``(config, run_dir)``, the same on every process (several processes: an error
+    one process sees is every process's; a default run directory is process 0's; configs that differ are
+    a ``DistributedError``)."""
+    with distributed.agree(training.ConfigError):
+        config, run_dir = config_of(ns)
+    if ns.run_dir is None:
+        run_dir = pathlib.Path(distributed.main_text(str(run_dir)))
+    distributed.check_same(f"{config.to_json()}\n{run_dir}\n{ns.resume} {ns.overwrite}", "configs")
+    return config, run_dir
+
+
 def main(argv: list[str] | None = None) -> int:
     ns = parser().parse_args(argv)
     devices.use_cpu_cores()
     try:
-        config, run_dir = _config(ns)
+        join_cluster(ns, PROG)
+        config, run_dir = agreed_config(ns, _config)
+        distributed.check_divides(config.chains, "--chains")
         result = training.train(config, run_dir, resume=ns.resume, overwrite=ns.overwrite,
-                                progress=not ns.no_progress)
-    except (training.ConfigError, CheckpointError) as err:
-        print(f"python -m mjx_biped.anneal: error: {err}", file=sys.stderr)
+                                progress=not ns.no_progress and distributed.is_main())
+    except (training.ConfigError, CheckpointError, distributed.DistributedError) as err:
+        print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2
+    if not distributed.is_main():
+        return 0
     print(summary_table(result))
     if ns.resume and result.epochs_run == 0:
         print(f"the run was already at epoch {result.config.epochs} with its summary written: nothing was run "

@@ -53,3 +53,32 @@ def add_arguments(parser: argparse.ArgumentParser, cls, titles: dict[str, str]) 
                    **({"choices": p.choices} if p.choices else {})}
         sections[p.group].add_argument(fields.flag(cls, name), dest=name, default=None, help=text, **options)
     return sections
+
+
+def add_cluster_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags that make a process one of several (``engine.distributed``): not hyperparameters, so
+    neither in ``config.json`` nor in a run's identity.  ``python -m mjx_biped.launch`` passes them."""
+    g = parser.add_argument_group("several processes (JAX's distributed runtime; python -m mjx_biped.launch "
+                                  "starts them on one machine)")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="process 0's address for all processes to meet at, or 'auto' (SLURM, Open MPI, ... "
+                        "detected by JAX); default: one process")
+    g.add_argument("--num-processes", type=int, default=None, metavar="N", help="processes in the run")
+    g.add_argument("--process-id", type=int, default=None, metavar="I", help="this process's index in [0, N)")
+    g.add_argument("--join-timeout", type=float, default=60.0, metavar="SECONDS",
+                   help="how long to wait for every process to join (default 60)")
+
+
+def join_cluster(ns: argparse.Namespace, prog: str) -> None:
+    """Joins the cluster the flags of ``add_cluster_arguments`` describe (nothing for one process).
+
+    Raises:
+      distributed.DistributedError: flags that do not fit together; a process that cannot join exits
+        with one line and code 2 (``distributed.initialize``).
+    """
+    from mjx_biped.engine import distributed
+
+    if ns.join_timeout <= 0:
+        raise distributed.DistributedError(f"--join-timeout must be positive, got {ns.join_timeout:g}")
+    distributed.initialize(distributed.cluster(ns.coordinator, ns.num_processes, ns.process_id, ns.join_timeout),
+                           prog)

@@ -3,9 +3,11 @@
 A per-block function ``block_fn(state, inputs, n) -> (state, outputs)`` runs
 ``n`` steps (``n`` static) of a batch whose state leaves carry the batch axis at
 ``axis``; its outputs carry it at ``axis + 1`` (a leading time axis from
-``lax.scan``).  ``make_batch`` shards that axis over the local devices with
+``lax.scan``).  ``make_batch`` shards that axis over the devices with
 ``jax.shard_map`` (the most devices that divide the batch, so a prime count runs
-on one) and, where a device's share is a multiple of ``block`` and larger, runs
+on one; with several processes, ``engine.distributed``, one global mesh over
+every process's devices, all of them, and the outputs come back whole to every
+process) and, where a device's share is a multiple of ``block`` and larger, runs
 it in blocks of ``block`` one after another (``lax.map``), each block through
 all ``n`` steps, so its working set stays in cache.  The layouts in use:
 
@@ -28,14 +30,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_biped.engine import distributed
+
 AXIS = "batch"  # the mesh axis the batch is sharded over
 
 BlockFn = Callable[[Any, Any, int], tuple[Any, Any]]
 
 
+def batch_devices() -> list:
+    """The devices a batch is sharded over: the local ones, or with several processes every process's."""
+    return jax.devices() if jax.process_count() > 1 else jax.local_devices()
+
+
 def device_count_for(n: int, devices=None) -> int:
-    """How many devices share a batch of ``n``: the most that divide it evenly."""
-    count = len(jax.local_devices() if devices is None else devices)
+    """How many devices share a batch of ``n``: the most that divide it evenly (with several processes,
+    all of them: ``distributed.check_divides`` refuses a batch they do not divide)."""
+    count = len(batch_devices() if devices is None else devices)
+    if jax.process_count() > 1:
+        return count
     return max(d for d in range(1, count + 1) if n % d == 0)
 
 
@@ -79,7 +91,8 @@ def make_batch(block_fn: BlockFn, axis: int = 0, inputs_axis: int | None = None,
     One compilation per ``n`` and device count; the inputs are placed as the
     program expects them, so a call never recompiles for their placement.
     """
-    devices = jax.local_devices()[:max_devices]
+    devices = batch_devices()[:max_devices]
+    several = jax.process_count() > 1
     out_axis = axis + 1
 
     def run_local(state, inputs, n):
@@ -109,12 +122,15 @@ def make_batch(block_fn: BlockFn, axis: int = 0, inputs_axis: int | None = None,
 
     def place(state, inputs):
         mesh = mesh_for(device_count_for(_size(state, axis), devices))
-        return (jax.device_put(state, jax.sharding.NamedSharding(mesh, spec(axis))),
-                jax.device_put(inputs, jax.sharding.NamedSharding(mesh, spec(inputs_axis))))
+        put = distributed.place if several else jax.device_put
+        return (put(state, jax.sharding.NamedSharding(mesh, spec(axis))),
+                put(inputs, jax.sharding.NamedSharding(mesh, spec(inputs_axis))))
 
     def run(state, inputs, n: int):
         # Placing the inputs as the program expects them keeps one compilation per shape.
         fn = compiled(int(n), device_count_for(_size(state, axis), devices))
-        return fn(*place(state, inputs))
+        state, outputs = fn(*place(state, inputs))
+        # Several processes: the state stays spread over them; the outputs come back whole (one all-gather).
+        return state, distributed.host(outputs) if several else outputs
 
     return Batch(run=run, place=place)

@@ -9,6 +9,9 @@ refuses them) are left out and restored as zeros of their shape.  Restores
 take an explicit target of NumPy arrays (shapes and dtypes from
 ``jax.eval_shape``), so a checkpoint written on one device count restores on
 another, and a shape mismatch is an error rather than a silent reshape.
+With several processes (``engine.distributed``) every process saves and
+restores together: a leaf spread over them is written shard by shard by its
+holders, a leaf every process holds whole by process 0.
 """
 
 from __future__ import annotations
@@ -52,6 +55,14 @@ def to_disk(state: Any) -> dict[str, Any]:
     return {name: _disk_leaf(x) for name, x in named_leaves(state).items() if np.prod(np.shape(x)) > 0}
 
 
+def _saved(x):
+    """A leaf as orbax saves it: with several processes, one that is whole on this process as NumPy (written
+    by process 0; orbax would see a copy per process), a global array as it is (written shard by shard)."""
+    if jax.process_count() > 1 and isinstance(x, jax.Array) and x.is_fully_addressable:
+        return np.asarray(x)
+    return x
+
+
 class Checkpoints:
     """A directory of orbax checkpoints, one per saved step.
 
@@ -77,7 +88,7 @@ class Checkpoints:
         """
         if step in self._manager.all_steps():
             self._manager.delete(step)
-        self._manager.save(step, args=ocp.args.StandardSave(to_disk(state)), force=True)
+        self._manager.save(step, args=ocp.args.StandardSave(jax.tree.map(_saved, to_disk(state))), force=True)
         self._manager.wait_until_finished()
 
     def latest_step(self) -> int | None:

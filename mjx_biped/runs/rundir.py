@@ -8,7 +8,10 @@ refuses a non-empty directory unless asked to overwrite, and overwrites only a
 run directory (one holding ``config.json``): a mistyped path never deletes
 data.  On resume every log is rewound to the restored checkpoint's step (what
 was written after it is dropped), after every check has passed.  Whole files
-are written atomically (``atomic_write``).
+are written atomically (``atomic_write``).  With several processes
+(``engine.distributed``) only process 0 writes (``atomic_write``, ``prepare``,
+the logs); every process checks, and a check one process fails fails all.
+A run made by N > 1 processes records N (``processes.json``) and resumes with N only.
 """
 
 from __future__ import annotations
@@ -26,9 +29,23 @@ from typing import Callable, Iterable, Protocol, Sequence
 
 import numpy as np
 
+from mjx_biped.engine import distributed
 from mjx_biped.runs import fields
 from mjx_biped.runs.checkpoint import Checkpoints
 from mjx_biped.runs.fields import ConfigError
+
+PROCESSES = "processes.json"  # the process count of a run made by several processes
+
+
+def recorded_processes(run_dir: pathlib.Path) -> int:
+    """How many processes made the run in ``run_dir`` (1 where ``processes.json`` is absent)."""
+    path = pathlib.Path(run_dir) / PROCESSES
+    if not path.is_file():
+        return 1
+    try:
+        return int(json.loads(path.read_text())["processes"])
+    except (ValueError, KeyError, TypeError) as err:
+        raise ConfigError(f"{path} is unreadable: {err}") from None
 
 
 class JsonConfig:
@@ -95,6 +112,8 @@ def check_writable(path: pathlib.Path) -> None:
 
 def prepare(run_dir: pathlib.Path, overwrite: bool) -> None:
     """Creates an empty ``run_dir``; a non-empty one only with ``overwrite``, and only if it is a run directory."""
+    if not distributed.is_main():  # several processes: process 0 prepares, the others checked (``RunDir.check``)
+        return
     check_destination(run_dir, overwrite)
     try:
         if run_dir.exists() and any(run_dir.iterdir()):
@@ -149,6 +168,8 @@ def atomic_write(path: pathlib.Path, write: Callable[[pathlib.Path], None]) -> N
     and keeps its suffix, so writers that infer the format from it (numpy,
     matplotlib) behave as for ``path``.
     """
+    if not distributed.is_main():  # several processes: process 0 writes
+        return
     path = pathlib.Path(path)
     tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
     try:
@@ -181,7 +202,8 @@ class Log(Protocol):
 
     def rewind(self, step: int) -> Callable[[], None]:
         """Checks that the log can go back to ``step`` (``ConfigError`` if not) and returns the change
-        that drops what was written after it; nothing is changed before that is called."""
+        that drops what was written after it (only process 0 applies it); nothing is changed before that
+        is called."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -195,6 +217,8 @@ class CsvLog:
         write_csv(self.path, self.header, [])
 
     def append(self, rows: Iterable[Sequence]) -> None:
+        if not distributed.is_main():
+            return
         with open(self.path, "a", newline="") as f:
             csv.writer(f).writerows(rows)
 
@@ -218,7 +242,8 @@ class NpzLog:
     directory: pathlib.Path
 
     def create(self) -> None:
-        self.directory.mkdir()
+        if distributed.is_main():
+            self.directory.mkdir()
 
     def parts(self) -> list[pathlib.Path]:
         """The chunks' files in step order."""
@@ -237,7 +262,7 @@ class NpzLog:
         late = [p for p in self.parts() if int(p.stem) >= step]
 
         def drop() -> None:
-            for p in late:
+            for p in late if distributed.is_main() else ():
                 p.unlink()
         return drop
 
@@ -269,29 +294,38 @@ class RunDir:
         write_text(self.path / "config.json", config.to_json())
 
     def create(self, config: JsonConfig, overwrite: bool) -> None:
-        """A fresh run: ``prepare``'s overwrite rule, then the config and empty logs."""
-        prepare(self.path, overwrite)
-        for log in self.logs:
-            log.create()
-        self.write_config(config)
+        """A fresh run: ``prepare``'s overwrite rule, then the config, empty logs and the process count."""
+        with distributed.agree(ConfigError):  # every process waits until process 0 has written
+            prepare(self.path, overwrite)
+            for log in self.logs:
+                log.create()
+            if distributed.process_count() > 1:
+                write_text(self.path / PROCESSES, json.dumps({"processes": distributed.process_count()}))
+            self.write_config(config)
 
     def check(self, resume: bool, overwrite: bool) -> None:
         """What ``create`` or ``resume`` would refuse of the directory itself, changing nothing (run it before
         any compile): a fresh run's destination (``check_destination``), or a resumed run's config.json and
-        writability."""
-        if not resume:
-            check_destination(self.path, overwrite)
-            return
-        if not (self.path / "config.json").is_file():
-            raise ConfigError(f"{self.path} is not a run directory (no config.json): nothing to resume")
-        check_writable(self.path)
+        writability and process count.  Every process checks; one's refusal is every process's."""
+        with distributed.agree(ConfigError):
+            if not resume:
+                check_destination(self.path, overwrite)
+                return
+            if not (self.path / "config.json").is_file():
+                raise ConfigError(f"{self.path} is not a run directory (no config.json): nothing to resume")
+            check_writable(self.path)
+            made, now = recorded_processes(self.path), distributed.process_count()
+            if made != now:
+                raise ConfigError(f"{self.path} was made by {made} process{'es' * (made > 1)}; it resumes with "
+                                  f"{made} only (--num-processes {made}), not {now}")
 
     def resume(self, config: JsonConfig, step: int, total: int, unit: str, total_flag: str) -> None:
         """Continues a run restored at ``step``: refuses one past ``total``, rewinds every log to ``step``
         and writes ``config`` (the resumable fields may have changed), only once every check has passed."""
-        if step > total:
-            raise ConfigError(f"the run is already at {unit} {step}, past {total_flag} {total}")
-        rewinds = [log.rewind(step) for log in self.logs]
-        self.write_config(config)
-        for rewind in rewinds:
-            rewind()
+        with distributed.agree(ConfigError):
+            if step > total:
+                raise ConfigError(f"the run is already at {unit} {step}, past {total_flag} {total}")
+            rewinds = [log.rewind(step) for log in self.logs]
+            self.write_config(config)
+            for rewind in rewinds:
+                rewind()

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_biped.engine import exchange, sa
+from mjx_biped.engine import distributed, exchange, sa
 from mjx_biped.engine.keys import INIT_TAG, PILOT_TAG, chain_keys
 from mjx_biped.engine.mlp import MLP
 from mjx_biped.runs import loop, resources, rundir
@@ -203,6 +203,7 @@ def swap_rounds(config: RunConfig, settings: sa.Settings, counts: np.ndarray | N
             return state
         state, attempted, accepted = swap(state, settings)
         if counts is not None:
+            attempted, accepted = distributed.host((attempted, accepted))
             counts[:] += (int(np.sum(attempted)), int(np.sum(accepted)))
         return state
     return after_chunk
@@ -312,11 +313,11 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
                         checkpoint=loop.Checkpointing(every=config.checkpoint_every, save=ckpt.save), progress=bar,
                         watchdog=loop.watchdog(config.watchdog_minutes, "python -m mjx_biped.anneal"))
     seconds = time.perf_counter() - t_start
-    state, info = done.state, done.outputs
+    state, info = distributed.host(done.state), done.outputs  # several processes: the state whole on each
     report = jax.tree.map(lambda x: np.asarray(x)[0], batch_report(report_fn)(state.best_params, settings.task))
     last = jax.tree.map(lambda x: x[-1, 0], info) if info is not None else last_epoch_info(rd / "metrics.csv", first)
     t0 = float(np.asarray(settings.schedule.t0)[0])
-    if not finished:
+    if not finished and distributed.is_main():
         _write_summary(rd / "summary.csv", state, report, last)
         plots.training_curves(rd / "metrics.csv", rd / "curves.png",
                               title=f"{config.chains} chains, {'greedy (T = 0)' if config.greedy else f'T0 = {t0:.4g}'}")
