@@ -1,0 +1,150 @@
+"""Several processes on JAX's distributed runtime: two local processes (gloo, localhost) against one.
+
+Each multi-process run goes through ``python -m mjx_biped.launch`` with a
+timeout; a process that outlives it is killed with its process group and the
+test fails.
+"""
+
+import os
+import pathlib
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+from test_training import states_equal, tree_digest
+
+from mjx_biped.cli import anneal
+from mjx_biped.runs.checkpoint import Checkpoints
+from mjx_biped.tasks.offline import training
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+TIMEOUT_S = 120  # one launch: two processes, their compiles and the run
+FLAGS = ["--chains", "4", "-K", "10", "--chunk-epochs", "5", "--checkpoint-every", "5", "--no-progress"]
+
+
+def launch(*args, n: int = 2, timeout: float = TIMEOUT_S) -> subprocess.CompletedProcess:
+    """``python -m mjx_biped.launch -n N -- anneal ARGS``, its process group killed after ``timeout``."""
+    proc = subprocess.Popen([sys.executable, "-m", "mjx_biped.launch", "-n", str(n), "--", "anneal", *map(str, args)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        pytest.fail(f"the launch did not end within {timeout} s: {args}")
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def errors(text: str) -> list[str]:
+    return [line for line in text.splitlines() if "error:" in line]
+
+
+def final_state(run_dir: pathlib.Path, epochs: int):
+    cfg = training.load_config(run_dir)
+    with Checkpoints(run_dir / "checkpoints", create=False) as ckpt:
+        return ckpt.restore(training.abstract_state(cfg), epochs)
+
+
+@pytest.fixture(scope="module")
+def one_process(tmp_path_factory):
+    """The reference: 20 epochs in this process (2 devices here, 1 under ``XLA_FLAGS``; 1 × 1 and 1 × 2
+    give the same run, ``test_training.test_one_device_gives_the_same_run_as_two``)."""
+    d = tmp_path_factory.mktemp("one") / "run"
+    assert anneal.main([*FLAGS, "--epochs", "20", "--run-dir", str(d)]) == 0
+    return d
+
+
+@pytest.mark.timeout(3 * TIMEOUT_S)
+def test_two_processes_killed_and_resumed_give_the_one_process_run(one_process, tmp_path, capsys):
+    """2 processes × 1 device, killed after a checkpoint and resumed by 2 processes: the same metrics,
+    summary and final state as 1 process uninterrupted; resuming it with 1 process is refused."""
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "mjx_biped.launch", "-n", "2", "--", "anneal", "--epochs", "20",
+                             "--run-dir", str(killed), *FLAGS], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+    deadline = time.monotonic() + TIMEOUT_S
+    while not (killed / "checkpoints" / "5").is_dir() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    steps = Checkpoints(killed / "checkpoints", create=False).all_steps()
+    assert 5 in steps and 20 not in steps, f"the kill did not land mid-run: checkpoints {steps}"
+
+    before = tree_digest(killed)
+    capsys.readouterr()
+    assert anneal.main(["--resume", "--run-dir", str(killed), "--no-progress"]) == 2
+    line, = errors(capsys.readouterr().err)
+    assert "made by 2 processes" in line and tree_digest(killed) == before
+
+    resumed = launch("--resume", "--run-dir", killed, "--no-progress")
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert f"run directory: {killed}" in resumed.stdout  # process 0's summary table
+    for name in ("metrics.csv", "summary.csv", "config.json"):
+        assert (killed / name).read_text() == (one_process / name).read_text(), name
+    states_equal(final_state(killed, 20), final_state(one_process, 20))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_process(i: int, port: int, *args) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "mjx_biped.anneal", *map(str, args), "--coordinator",
+                             f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+
+
+def finish(procs: list[subprocess.Popen], timeout: float) -> list[tuple[int, str]]:
+    """Every process's exit code and stderr; all are killed (and the test fails) after ``timeout``."""
+    try:
+        errs = [p.communicate(timeout=timeout)[1] for p in procs]
+        return [(p.returncode, err) for p, err in zip(procs, errs)]
+    except subprocess.TimeoutExpired:
+        for p in procs:
+            p.kill()
+        pytest.fail(f"a process did not end within {timeout} s")
+    finally:
+        for p in procs:
+            p.wait()
+
+
+@pytest.mark.timeout(TIMEOUT_S)
+def test_unreachable_coordinator_and_mismatched_configs_end_every_process(tmp_path):
+    """No coordinator within --join-timeout: one line, exit 2.  Processes given different configs: one
+    line on each, exit 2, no run directory written."""
+    lone = start_process(1, free_port(), "--join-timeout", 3, "--run-dir", tmp_path / "lone")
+    port = free_port()
+    pair = [start_process(i, port, "--run-dir", tmp_path / "pair", *FLAGS[:-1], "--seed", i) for i in (0, 1)]
+    for code, err in finish([lone, *pair], TIMEOUT_S - 10):
+        assert code == 2, err[-2000:]
+        line, = errors(err)
+        assert "could not join" in line or "different configs" in line
+    assert not (tmp_path / "lone").exists() and not (tmp_path / "pair").exists()
+
+
+@pytest.mark.parametrize("flags, says", [
+    (["--coordinator", "127.0.0.1:1234", "--num-processes", "2", "--process-id", "2"], "--process-id must be in"),
+    (["--coordinator", "127.0.0.1", "--num-processes", "2", "--process-id", "0"], "HOST:PORT"),
+    (["--num-processes", "2"], "go together"),
+    (["--join-timeout", "0"], "--join-timeout"),
+])
+def test_bad_cluster_flags_are_one_line(flags, says, tmp_path, capsys):
+    assert anneal.main([*flags, "--run-dir", str(tmp_path / "r"), "--no-progress"]) == 2
+    line, = errors(capsys.readouterr().err)
+    assert says in line and not (tmp_path / "r").exists()
+
+
+def test_launcher_bad_input_is_one_line():
+    for args in (["-n", "0", "anneal"], ["-n", "2", "anneal", "--process-id", "1"], ["-n", "2", "train"]):
+        done = subprocess.run([sys.executable, "-m", "mjx_biped.launch", *args], cwd=ROOT, capture_output=True,
+                              text=True, timeout=60, env={**os.environ, "PYTHONPATH": str(ROOT)})
+        assert done.returncode == 2 and len(done.stderr.strip().splitlines()) <= 2, done.stderr
+        assert "error:" in done.stderr.strip().splitlines()[-1]
