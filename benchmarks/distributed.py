@@ -9,7 +9,8 @@ and 256 chains:
 - ``1x2``: one process, ``devices.use_cpu_cores()`` (one single-threaded device per core: the CLI's set-up);
 - ``2x1``: two processes (``engine.distributed``, gloo), each pinned to one core with one device, as
   ``python -m mjx_biped.launch -n 2`` starts them; the chains sharded over the global mesh, each call's
-  telemetry all-gathered (as a run does per chunk).
+  telemetry all-gathered (as a run does per chunk);
+- ``2x1u``: the same, unpinned (each process one single-threaded device, the OS places them).
 
 A worker compiles, runs one call, then times ``repeats`` repeats of about
 ``repeat_s`` seconds (compile excluded).  The set-ups take turns, round after
@@ -24,6 +25,7 @@ repeat of every round, and a ratio is of two such medians.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import json
 import math
@@ -38,10 +40,11 @@ import time
 from common import code_version, cpu_model, publish, spread
 
 CHAINS = (64, 256)
-SETUPS = ("1x1", "1x2", "2x1")
+SETUPS = ("1x1", "1x2", "2x1", "2x1u")
 K = 100
 PROPOSALS_PER_CALL = 20_000  # sizes E, the epochs per ``runner.run`` call (a chunk)
 START, END = "<!-- distributed-bench:start -->", "<!-- distributed-bench:end -->"
+ONE_DEVICE = "--xla_force_host_platform_device_count=1"
 TIMEOUT_S = 600  # one worker launch
 
 
@@ -54,8 +57,8 @@ def worker(ns: argparse.Namespace) -> None:
     from mjx_biped.cli.args import join_cluster
     from mjx_biped.engine import devices, distributed
 
-    if ns.setup != "1x1":
-        devices.use_cpu_cores()
+    if ns.setup in ("1x2", "2x1"):
+        devices.use_cpu_cores()  # 2x1: pinned to one core, so one device
     join_cluster(ns, "benchmarks/distributed.py")
     import jax
 
@@ -88,19 +91,36 @@ def worker(ns: argparse.Namespace) -> None:
                            epochs_per_call=n_epochs, calls=calls, first_call_s=first_s, rates=rates), f)
 
 
+@contextlib.contextmanager
+def _environment(env: dict | None):
+    """``os.environ`` replaced by ``env`` (None: unchanged) for the processes started inside."""
+    saved = dict(os.environ)
+    if env is not None:
+        os.environ.update(env)
+    try:
+        yield
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+
+
 def run_setup(setup: str, chains: int, repeats: int, repeat_s: float) -> dict:
     """One worker launch of ``setup``: its processes, their result from process 0."""
     from mjx_biped.cli import launch
+    from mjx_biped.engine import devices
 
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "result.json")
         base = [sys.executable, os.path.abspath(__file__), "--worker", str(chains), "--setup", setup, "--out", out,
                 "--repeats", str(repeats), "--repeat-s", str(repeat_s)]
-        env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=1"} if setup == "1x1" else None
-        if setup == "2x1":
+        flags = {"1x1": ONE_DEVICE, "2x1u": f"{ONE_DEVICE} {devices.THREAD_FLAG}=false"}.get(setup)
+        env = {**os.environ, "XLA_FLAGS": flags} if flags else None
+        if setup.startswith("2x1"):
             port = launch.free_port()
             own = ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
-            procs = launch.start([[*base, *own, "--process-id", str(i)] for i in range(2)], launch.core_shares(2))
+            with _environment(env):
+                procs = launch.start([[*base, *own, "--process-id", str(i)] for i in range(2)],
+                                     launch.core_shares(2) if setup == "2x1" else None)
             code = launch.wait(procs)
         else:
             code = subprocess.run(base, env=env, timeout=TIMEOUT_S).returncode
@@ -136,13 +156,15 @@ def render(rates: dict, chains: tuple[int, ...], command: str, load: tuple[float
              "settings (840 parameters, 50 postures, K = 100)",
              "- set-ups: 1x1 = one process, JAX's default CPU device; 1x2 = one process, `devices.use_cpu_cores()` "
              "(2 single-threaded devices); 2x1 = 2 processes of one single-threaded device each, pinned to a core, "
-             "one global mesh over gloo (`python -m mjx_biped.launch -n 2`)", "",
-             "| chains | 1x1 proposals/s | 1x2 proposals/s | 2x1 proposals/s | 2x1 / 1x2 | 2x1 / 1x1 | 1x2 / 1x1 |",
-             "|---:|---:|---:|---:|---:|---:|---:|"]
+             "one global mesh over gloo (`python -m mjx_biped.launch -n 2`); 2x1u = the same, unpinned", "",
+             "| chains | " + " | ".join(f"{s} proposals/s" for s in SETUPS)
+             + " | 2x1 / 1x2 | 2x1u / 1x2 | 2x1 / 1x1 | 1x2 / 1x1 |",
+             "|---:" * (len(SETUPS) + 5) + "|"]
     for c in chains:
         m = {s: med[(s, c)] for s in SETUPS}
         lines.append(f"| {c} | " + " | ".join(f"{m[s]:,.0f} ({spread(rates[(s, c)])})" for s in SETUPS)
-                     + f" | {m['2x1'] / m['1x2']:.2f}× | {m['2x1'] / m['1x1']:.2f}× | {m['1x2'] / m['1x1']:.2f}× |")
+                     + f" | {m['2x1'] / m['1x2']:.2f}× | {m['2x1u'] / m['1x2']:.2f}× | {m['2x1'] / m['1x1']:.2f}× "
+                       f"| {m['1x2'] / m['1x1']:.2f}× |")
     if 64 in chains:
         r = med[("2x1", 64)] / med[("1x2", 64)]
         lines += ["", f"Target (offline, 64 chains, 2x1 ≥ 0.9× 1x2): {r:.2f}× — {'met' if r >= 0.9 else 'NOT met'}."]

@@ -14,9 +14,11 @@ import sys
 import time
 
 import pytest
+from test_sweep import tiny_file
 from test_training import states_equal, tree_digest
 
 from mjx_biped.cli import anneal
+from mjx_biped.cli import sweep as sweep_cli
 from mjx_biped.runs.checkpoint import Checkpoints
 from mjx_biped.tasks.offline import training
 
@@ -25,9 +27,9 @@ TIMEOUT_S = 120  # one launch: two processes, their compiles and the run
 FLAGS = ["--chains", "4", "-K", "10", "--chunk-epochs", "5", "--checkpoint-every", "5", "--no-progress"]
 
 
-def launch(*args, n: int = 2, timeout: float = TIMEOUT_S) -> subprocess.CompletedProcess:
-    """``python -m mjx_biped.launch -n N -- anneal ARGS``, its process group killed after ``timeout``."""
-    proc = subprocess.Popen([sys.executable, "-m", "mjx_biped.launch", "-n", str(n), "--", "anneal", *map(str, args)],
+def launch(*args, command: str = "anneal", n: int = 2, timeout: float = TIMEOUT_S) -> subprocess.CompletedProcess:
+    """``python -m mjx_biped.launch -n N -- COMMAND ARGS``, its process group killed after ``timeout``."""
+    proc = subprocess.Popen([sys.executable, "-m", "mjx_biped.launch", "-n", str(n), "--", command, *map(str, args)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
     try:
@@ -148,3 +150,25 @@ def test_launcher_bad_input_is_one_line():
                               text=True, timeout=60, env={**os.environ, "PYTHONPATH": str(ROOT)})
         assert done.returncode == 2 and len(done.stderr.strip().splitlines()) <= 2, done.stderr
         assert "error:" in done.stderr.strip().splitlines()[-1]
+
+
+@pytest.mark.timeout(3 * TIMEOUT_S)
+def test_a_two_group_sweep_over_two_processes_resumes_and_equals_one_process(tmp_path):
+    """Each group sharded over both processes: stopped after its first group and resumed by 2 processes,
+    the sweep's tables equal a 1-process sweep's, and the finished group is not recomputed."""
+    def make(name):
+        path = tiny_file(tmp_path, name, t0="[0.001, 1.0]", delta_epoch="[0]")  # 3 settings, 2 per group
+        return path, tmp_path / name
+
+    one, one_out = make("one")
+    assert sweep_cli.main([str(one), "--no-progress"]) == 0
+    two, two_out = make("two")
+    first = launch(two, "--no-progress", "--max-groups", 1, command="sweep")
+    assert first.returncode == 0, first.stderr[-2000:]
+    done, = (two_out / "groups").iterdir()
+    before = done.read_bytes()
+    second = launch(two, "--no-progress", command="sweep")
+    assert second.returncode == 0, second.stderr[-2000:]
+    assert "1 done, 1 to run" in second.stdout and done.read_bytes() == before
+    for name in ("summary.csv", "REPORT.md"):
+        assert (two_out / name).read_text() == (one_out / name).read_text(), name

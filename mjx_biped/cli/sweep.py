@@ -7,7 +7,8 @@ import dataclasses
 import pathlib
 import sys
 
-from mjx_biped.cli.args import Parser
+from mjx_biped.cli.args import Parser, add_cluster_arguments, join_cluster
+from mjx_biped.engine import distributed
 from mjx_biped.sweep.execute import run
 from mjx_biped.sweep.grouping import plan, proposals
 from mjx_biped.sweep.spec import Sweep, SweepError, load, show
@@ -34,6 +35,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--plan", action="store_true", help="print the settings and groups, run nothing")
     p.add_argument("--max-groups", type=int, default=None, help="stop after computing this many groups")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_cluster_arguments(p)
     return p
 
 
@@ -62,10 +64,18 @@ def main(argv: list[str] | None = None) -> int:
         from mjx_biped.engine import devices
 
         devices.use_cpu_cores()
-        outcome = run(sweep, progress=not ns.no_progress, max_groups=ns.max_groups, log=print)
-    except training.ConfigError as err:
+        join_cluster(ns, PROG)
+        main_process = distributed.is_main()
+        distributed.check_same(f"{sweep.text}\n{sweep.out}\n{ns.max_groups}", "sweeps")
+        for g in plan(sweep):
+            distributed.check_divides(g.static.chains, f"group {g.id}'s chains")
+        outcome = run(sweep, progress=not ns.no_progress and main_process, max_groups=ns.max_groups,
+                      log=print if main_process else lambda s: None)
+    except (training.ConfigError, distributed.DistributedError) as err:
         print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2
+    if not main_process:
+        return 0
     if outcome.complete and not outcome.up_to_date:
         print((outcome.out / "REPORT.md").read_text())
     return 0

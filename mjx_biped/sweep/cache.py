@@ -17,21 +17,26 @@ import zipfile
 
 import numpy as np
 
+from mjx_biped.engine import distributed
 from mjx_biped.runs.rundir import atomic_write, check_writable, write_text
 from mjx_biped.sweep.grouping import Group, run_configs
 from mjx_biped.sweep.spec import Sweep, SweepError, canonical, digest
 
 
 def prepare_dir(sweep: Sweep) -> None:
-    """Creates the sweep directory, refusing a non-empty folder that is not a sweep directory."""
+    """Creates the sweep directory, refusing a non-empty folder that is not a sweep directory (several
+    processes: process 0 checks and creates it, the others wait and share its refusal)."""
     out = sweep.out
-    check_writable(out)
-    if out.exists() and not out.is_dir():
-        raise SweepError(f"{out} exists and is not a directory")
-    if out.exists() and any(out.iterdir()) and not (out / "sweep.toml").is_file():
-        raise SweepError(f"{out} is not empty and is not a sweep directory (no sweep.toml): choose another out")
-    (out / "groups").mkdir(parents=True, exist_ok=True)
-    write_text(out / "sweep.toml", sweep.text)
+    with distributed.agree(SweepError):
+        if not distributed.is_main():
+            return
+        check_writable(out)
+        if out.exists() and not out.is_dir():
+            raise SweepError(f"{out} exists and is not a directory")
+        if out.exists() and any(out.iterdir()) and not (out / "sweep.toml").is_file():
+            raise SweepError(f"{out} is not empty and is not a sweep directory (no sweep.toml): choose another out")
+        (out / "groups").mkdir(parents=True, exist_ok=True)
+        write_text(out / "sweep.toml", sweep.text)
 
 
 # ---------------------------------------------------------------- groups/

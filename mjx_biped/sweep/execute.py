@@ -1,6 +1,7 @@
 """Running a sweep: each group as one compiled program, finished groups cached, then the outputs.
 
-Groups run one after another (``grouping.plan``); each finished group is
+Groups run one after another (``grouping.plan``), each sharded over every device (with several
+processes, ``engine.distributed``, over all of theirs); each finished group is
 saved in ``groups/`` (``cache``), so a stopped sweep resumes where it stopped,
 and a finished one whose ``done.json`` is current does nothing.
 """
@@ -14,6 +15,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
+from mjx_biped.engine import distributed
 from mjx_biped.runs import loop
 from mjx_biped.sweep import cache
 from mjx_biped.sweep.grouping import Group, plan, proposals, run_configs
@@ -59,6 +61,7 @@ def run_group(sweep: Sweep, group: Group, on_chunk: Callable[[int], None] = lamb
                      sink=lambda epoch, info: infos.append(info), after_chunk=training.between_chunks(static, settings),
                      progress=lambda n, st, info: on_chunk(n * len(runs) * static.chains * static.k),
                      watchdog=loop.watchdog(static.watchdog_minutes, f"python -m mjx_biped.sweep: group {group.id}")).state
+    state = distributed.host(state)  # several processes: the group's chains whole on each
     real = len(group.members)
     info = jax.tree.map(lambda *xs: np.moveaxis(np.concatenate(xs, 0), 0, 1)[:real], *infos)  # [S, E, C]
     rep = jax.tree.map(lambda x: np.asarray(x)[:real], report(state.best_params, settings.task))
