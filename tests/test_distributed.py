@@ -156,9 +156,9 @@ def test_launcher_bad_input_is_one_line():
 def test_a_two_group_sweep_over_two_processes_resumes_and_equals_one_process(tmp_path):
     """Each group sharded over both processes: stopped after its first group and resumed by 2 processes,
     the sweep's tables equal a 1-process sweep's, and the finished group is not recomputed."""
-    def make(name):
-        path = tiny_file(tmp_path, name, t0="[0.001, 1.0]", delta_epoch="[0]")  # 3 settings, 2 per group
-        return path, tmp_path / name
+    def make(name):  # 3 settings, 2 per group; the same sweep name (it heads REPORT.md) in two folders
+        (tmp_path / name).mkdir()
+        return tiny_file(tmp_path / name, "tiny", t0="[0.001, 1.0]", delta_epoch="[0]"), tmp_path / name / "tiny"
 
     one, one_out = make("one")
     assert sweep_cli.main([str(one), "--no-progress"]) == 0
