@@ -26,13 +26,13 @@ import time
 from mjx_biped.cli.args import Parser
 
 PROG = "python -m mjx_biped.launch"
-COMMANDS = ("anneal", "online", "sweep")
+COMMANDS = ("anneal", "sweep")  # online runs in one process (not yet on the distributed runtime)
 OWN_FLAGS = ("--coordinator", "--num-processes", "--process-id")
 STOP_GRACE_S = 5.0  # how long a stopped process may take to exit before it is killed
 
 
 def parser() -> argparse.ArgumentParser:
-    p = Parser(prog=PROG, description="Run one anneal, online or sweep command as N local processes that form "
+    p = Parser(prog=PROG, description="Run one anneal or sweep command as N local processes that form "
                                       "one JAX cluster (gloo on CPU): chains are sharded over every process's "
                                       "devices, process 0 writes the run directory.",
                epilog="Example: python -m mjx_biped.launch -n 2 -- anneal --chains 64. Bad input prints one line "
