@@ -145,7 +145,8 @@ def test_bad_cluster_flags_are_one_line(flags, says, tmp_path, capsys):
 
 
 def test_launcher_bad_input_is_one_line():
-    for args in (["-n", "0", "anneal"], ["-n", "2", "anneal", "--process-id", "1"], ["-n", "2", "train"], ["-n", "2", "online"]):
+    for args in (["-n", "0", "anneal"], ["-n", "2", "anneal", "--process-id", "1"], ["-n", "2", "train"],
+                 ["-n", "2", "online"]):
         done = subprocess.run([sys.executable, "-m", "mjx_biped.launch", *args], cwd=ROOT, capture_output=True,
                               text=True, timeout=60, env={**os.environ, "PYTHONPATH": str(ROOT)})
         assert done.returncode == 2 and len(done.stderr.strip().splitlines()) <= 2, done.stderr
