@@ -36,13 +36,14 @@ $(EVOSAX_STAMP): $(STAMP)
 	touch $(EVOSAX_STAMP)
 
 ## bench: side-by-side benchmarks (offline SA, online loop vs native MuJoCo, baselines with the optional evosax,
-## optimisers at equal wall time);
+## optimisers at equal wall time, 2 processes against 1);
 ## writes their tables into BENCHMARKS.md
 bench: $(EVOSAX_STAMP)
 	$(PY) benchmarks/offline.py --write BENCHMARKS.md
 	$(PY) benchmarks/online.py --write BENCHMARKS.md
 	$(PY) benchmarks/baselines.py --write BENCHMARKS.md
 	$(PY) benchmarks/walltime.py --write BENCHMARKS.md
+	$(PY) benchmarks/distributed.py --write BENCHMARKS.md
 
 ## viewer: open the model in MuJoCo's viewer (needs a display)
 viewer: $(STAMP)
