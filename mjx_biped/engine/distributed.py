@@ -207,16 +207,18 @@ def host(tree: Any) -> Any:
     import jax
     from jax.experimental import multihost_utils
 
-    def one(x):
-        if not isinstance(x, jax.Array):
-            return x
-        if _is_key(x):
-            return jax.random.wrap_key_data(host(jax.random.key_data(x)), impl=jax.random.key_impl(x))
-        if x.is_fully_addressable or x.is_fully_replicated:
-            return np.asarray(x)
-        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
-
-    return jax.tree.map(one, tree)
+    leaves, treedef = jax.tree.flatten(tree)
+    keys = [isinstance(x, jax.Array) and _is_key(x) for x in leaves]
+    data = [jax.random.key_data(x) if key else x for x, key in zip(leaves, keys)]
+    spread = [i for i, x in enumerate(data) if isinstance(x, jax.Array)
+              and not (x.is_fully_addressable or x.is_fully_replicated)]
+    gathered = multihost_utils.process_allgather([data[i] for i in spread], tiled=True) if spread else []
+    for i, x in zip(spread, gathered):  # one all-gather for every spread leaf
+        data[i] = x
+    out = [np.asarray(x) if isinstance(x, jax.Array | np.ndarray) else x for x in data]
+    out = [jax.random.wrap_key_data(x, impl=jax.random.key_impl(leaf)) if key else x
+           for x, leaf, key in zip(out, leaves, keys)]
+    return jax.tree.unflatten(treedef, out)
 
 
 def place(tree: Any, sharding) -> Any:
