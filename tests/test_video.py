@@ -17,6 +17,7 @@ import pytest
 
 from mjx_biped.cli import video as video_cli
 from mjx_biped.robot import model
+from mjx_biped.runs import formats
 from mjx_biped.viz import video
 
 HAS_OSMESA = ctypes.util.find_library("OSMesa") is not None
@@ -36,7 +37,7 @@ def write_run(run_dir, n=3, groups=("clean", "mass 4.189 kg")):
     joints = np.zeros((n, r, len(model.JOINT_NAMES)), np.float32)
     joints[:, :, model.JOINT_NAMES.index("right_hip_roll")] = np.linspace(0.0, np.pi / 2, n)[:, None]
     np.savez_compressed(
-        run_dir / "trajectory.npz",
+        run_dir / "trajectory.npz", format=formats.tag("trajectory"),
         group=np.array(groups), dt=0.004,
         cycle=np.repeat(np.arange(n, dtype=np.int32)[:, None] * 25, r, axis=1),
         root=np.broadcast_to(m.qpos0[:7], (n, r, 7)).astype(np.float32),
