@@ -196,3 +196,16 @@ def test_report_names_the_variant_that_widens_the_envelope():
     lines = online_report.comparison_lines(online_report.panels(sw, cells))
     assert "the widest envelope is **ankle_gain=0.1**" in lines[-1]
     assert "2 of 2 cells" in lines[0] and "1 of 2 cells" in lines[1] and "Fisher p = 0.00" in lines[1]
+
+
+def test_a_batch_that_all_falls_ends_at_once_with_its_table(tmp_path):
+    """An absurd load: every robot of the batch falls within its first chunk, and the run ends there (at the
+    first chunk boundary after the last verdict), not at max_cycles, with its summary written."""
+    path = tmp_path / "falls.toml"
+    path.write_text(TINY.replace("max_cycles = 200", "max_cycles = 40000").format(
+        out=tmp_path / "falls", group_chains=4, mass="1e9"))
+    assert sweep_cli.main([str(path), "--no-progress"]) == 0
+    with open(tmp_path / "falls" / "summary.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2 and all(float(r["fell_share"]) == 1.0 for r in rows)
+    assert all(int(r["cycles_run"]) <= 300 for r in rows), [r["cycles_run"] for r in rows]
