@@ -73,3 +73,18 @@ def test_bad_input_is_one_line_exit_2_and_changes_nothing(cli, case, tmp_path, c
     assert err.startswith(f"python -m mjx_biped.{cli}: error: ") and "\n" not in err, err
     assert message in err, err
     assert _snapshot(tmp_path) == before
+
+
+@pytest.mark.parametrize("kind, toml", [
+    ("offline", "chains = 100000000\nepochs = 10\n[grid]\nt0 = [1.0, 2.0]\n"),
+    ("online", 'task = "online"\nphysics = "native"\nchains = 100000000\nmax_cycles = 200\n'
+               "[grid]\ntilt_deg = [0.0, 2.0]\n"),
+])
+def test_a_sweep_that_cannot_fit_is_refused_before_anything_is_written(kind, toml, tmp_path, capsys):
+    from mjx_biped.cli import sweep
+
+    (tmp_path / "s.toml").write_text(f'out = "{tmp_path / "out"}"\n{toml}')
+    assert sweep.main([str(tmp_path / "s.toml"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "GiB available: use fewer chains" in err, err
+    assert not (tmp_path / "out").exists()

@@ -139,6 +139,37 @@ def test_native_resume_is_bit_exact(tmp_path, native_run):
         np.testing.assert_array_equal(a[k], b[k])
 
 
+def test_trajectory_re_drives_a_robot_exactly_in_mujoco(native_run, mj_model):
+    """From any sample of trajectory.npz, MuJoCo itself (mj_setState + the warm start, the next sample's
+    set-points as controls) steps every robot, each in its group's model, to the next sample's state bit for
+    bit; left to run on its own warm starts it stays within 1e-12 over 20 cycles (the backend's warm start is
+    recovered from the Euler update, within ~1e-14 of MuJoCo's own: ``native.py``)."""
+    t = np.load(native_run.run_dir / "trajectory.npz")
+    assert str(t["physics"]) == "native" and t["motion"].shape[0] == t["qpos"].shape[1]
+    assert list(t["joint_names"]) == list(model.JOINT_NAMES) and t["motion"].shape[2] == len(t["dof_names"])
+    np.testing.assert_array_equal(t["qpos"][..., :7].astype(np.float32), t["root"])
+    stepper, settings = native.Stepper(mj_model), NATIVE.settings()
+
+    def restart(m, i, r):
+        d = mujoco.MjData(m)
+        mujoco.mj_setState(m, d, np.concatenate([[t["time"][i, r]], t["qpos"][i, r], t["qvel"][i, r]]),
+                           native.FULLPHYSICS)
+        d.qacc_warmstart[:] = t["warmstart"][i, r]
+        return d
+
+    for r in range(t["qpos"].shape[1]):
+        m = stepper.model(float(settings.perturbation.tilt[r]), float(settings.perturbation.added_mass[r]))
+        free = restart(m, 10, r)
+        for i in range(11, 31):
+            d = restart(m, i - 1, r)
+            for x in (d, free):
+                x.ctrl[:] = t["command"][i, r].astype(np.float64)
+                mujoco.mj_step(m, x)
+            np.testing.assert_array_equal(d.qpos, t["qpos"][i, r], err_msg=f"robot {r}, sample {i}")
+            np.testing.assert_array_equal(d.qvel, t["qvel"][i, r], err_msg=f"robot {r}, sample {i}")
+            np.testing.assert_allclose(free.qpos, t["qpos"][i, r], rtol=0, atol=1e-12)
+
+
 def test_a_native_robot_that_diverges_leaves_the_others_alone(native_run):
     on = env.make(NATIVE.controller)
     settings = NATIVE.settings()

@@ -18,11 +18,13 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 from mjx_biped.engine import distributed
-from mjx_biped.runs import loop
+from mjx_biped.runs import loop, resources
 from mjx_biped.sweep import cache, online, online_report, report
 from mjx_biped.sweep.grouping import UNITS, Group, plan, run_configs, work
 from mjx_biped.sweep.spec import Sweep
 from mjx_biped.tasks.offline import training
+from mjx_biped.tasks.online import env
+from mjx_biped.tasks.online import training as online_training
 
 
 @functools.cache
@@ -102,6 +104,18 @@ class Outcome(NamedTuple):
     seconds: float
 
 
+def check_memory(sweep: Sweep, group: Group) -> None:
+    """Refuses (``ConfigError``, one line) a group whose state cannot fit in the memory available now
+    (``runs.resources``: shapes only, nothing allocated)."""
+    static, n = group.static, group.slots * group.static.chains
+    if sweep.task == "online":
+        per = online_training.robot_bytes(static, env.make(static.controller))
+    else:
+        per = resources.nbytes(training.abstract_state(static)) / static.chains
+    resources.check(per * n, f"sweep group {group.id} ({n:,} {'robots' if sweep.task == 'online' else 'chains'})",
+                    "use fewer chains or a smaller group_chains")
+
+
 def run(sweep: Sweep, progress: bool = True, max_groups: int | None = None,
         log: Callable[[str], None] = lambda s: None) -> Outcome:
     """Runs (or resumes) a sweep into ``sweep.out`` and writes its outputs.
@@ -124,9 +138,11 @@ def run(sweep: Sweep, progress: bool = True, max_groups: int | None = None,
         log(f"sweep {sweep.name}: all {len(groups)} groups done and the outputs are up to date in {sweep.out}; nothing to do")
         return Outcome(out=sweep.out, groups=len(groups), computed=0, complete=True, up_to_date=True,
                        seconds=time.perf_counter() - t_start)
-    cache.prepare_dir(sweep)
     results = {g.id: cache.load_group(sweep, g) for g in groups}
     todo = [g for g in groups if results[g.id] is None]
+    for g in todo:  # before anything is written or compiled
+        check_memory(sweep, g)
+    cache.prepare_dir(sweep)
     shapes = len({g.static for g in groups})
     log(f"sweep {sweep.name}: {len(sweep.configs)} settings in {len(groups)} groups ({shapes} compiled "
         f"shape{'s' * (shapes > 1)}); {len(groups) - len(todo)} done, {len(todo)} to run -> {sweep.out}")

@@ -58,7 +58,12 @@ class Robot(NamedTuple):
 
 
 class Record(NamedTuple):
-    """One trajectory sample of one robot (every ``record_every`` cycles)."""
+    """One trajectory sample of one robot (every ``record_every`` cycles).
+
+    ``joints``, ``root`` and ``restart`` are the physics state after the sample's cycle; ``com``, ``cop`` and
+    ``loads`` come from the sensors, which MuJoCo and MJX evaluate before a step integrates: one physics step
+    (4 ms) older.
+    """
 
     cycle: jax.Array
     com: jax.Array  # [2] ground COM in the left sole frame
@@ -68,7 +73,8 @@ class Record(NamedTuple):
     target: jax.Array  # [8] the networks' targets
     joints: jax.Array  # [16] joint positions
     root: jax.Array  # [7] free-joint position and quaternion (with ``joints``, the whole qpos)
-    command: jax.Array  # [16] set-points
+    command: jax.Array  # [16] set-points (the controls of the physics step that ended at this sample)
+    restart: jax.Array  # the physics state after this cycle, exactly (``physics.Physics.restart``)
     error: jax.Array
     status: jax.Array
     target_index: jax.Array
@@ -197,6 +203,7 @@ class Env:
         return Record(cycle=robot.cycle, com=obs.com, cop=obs.cop, loads=obs.loads / self.observer.weight,
                       output=robot.accepted, target=settings.motion[robot.target][task.NET_SLOT],
                       joints=obs.joints, root=self.physics.sensed(robot.data)[1][:7], command=robot.command,
+                      restart=self.physics.restart(robot.data),
                       error=robot.error, status=robot.status, target_index=robot.target)
 
 

@@ -55,6 +55,8 @@ class Physics(NamedTuple):
         a step that goes non-finite (natively: or that MuJoCo resets) leaves ``data`` as it was.
       sensed: ``sensed(data) -> (sensordata [nsensordata], qpos [nq])``.
       gravity: ``gravity(p) -> [3]`` gravity in the floor's frame.
+      restart: ``restart(data) -> [n]``: what restarts the physics exactly (time, qpos, qvel, warm start) as
+        one flat vector, for the records (``decode`` reads it back).
     """
 
     name: str
@@ -62,6 +64,20 @@ class Physics(NamedTuple):
     step: Callable[[Any, jax.Array, Perturbation], tuple[Any, jax.Array]]
     sensed: Callable[[Any], tuple[jax.Array, jax.Array]]
     gravity: Callable[[Perturbation], jax.Array]
+    restart: Callable[[Any], jax.Array]
+
+
+def decode(name: str, restart: np.ndarray, m: mujoco.MjModel | None = None) -> dict[str, np.ndarray]:
+    """``time [...]``, ``qpos [..., nq]``, ``qvel [..., nv]``, ``warmstart [..., nv]`` (float64) of the
+    ``restart`` vectors ``[..., n]`` of backend ``name``: natively MuJoCo's float64 state bit for bit
+    (``mj_setState`` with ``mjSTATE_FULLPHYSICS`` and ``qacc_warmstart`` restart it exactly), from MJX its
+    float32 values."""
+    m = model.load() if m is None else m
+    x = np.ascontiguousarray(restart)
+    x = x.view(np.float64) if name == "native" else x.astype(np.float64)
+    nq, nv = m.nq, m.nv
+    return {"time": x[..., 0], "qpos": x[..., 1:1 + nq], "qvel": x[..., 1 + nq:1 + nq + nv],
+            "warmstart": x[..., 1 + nq + nv:1 + nq + 2 * nv]}
 
 
 def _keep_finite(new, old, finite: jax.Array):
@@ -82,7 +98,8 @@ def make_mjx(m: mujoco.MjModel) -> Physics:
         return _keep_finite(new, d, finite), finite
 
     return Physics(name="mjx", init=init, step=step, sensed=lambda d: (d.sensordata, d.qpos),
-                   gravity=lambda p: overrides.apply(mx, p).opt.gravity)
+                   gravity=lambda p: overrides.apply(mx, p).opt.gravity,
+                   restart=lambda d: jnp.concatenate([d.time[None], d.qpos, d.qvel, d.qacc_warmstart]))
 
 
 class NativeData(NamedTuple):
@@ -179,7 +196,8 @@ def make_native(m: mujoco.MjModel, threads: int | None = None) -> Physics:
 
     g = float(-m.opt.gravity[2])
     return Physics(name="native", init=init, step=step, sensed=lambda d: (d.sensordata, d.qpos),
-                   gravity=lambda p: gravity(p.tilt, g))
+                   gravity=lambda p: gravity(p.tilt, g),
+                   restart=lambda d: jnp.concatenate([d.state, d.warmstart]))  # (time, qpos, qvel), warm start
 
 
 def make(name: str, m: mujoco.MjModel | None = None) -> Physics:

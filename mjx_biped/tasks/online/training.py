@@ -27,9 +27,10 @@ import numpy as np
 
 from mjx_biped.engine import sa
 from mjx_biped.engine.keys import chain_keys
+from mjx_biped.robot import model
 from mjx_biped.runs import formats, loop, resources, rundir
 from mjx_biped.runs.fields import ConfigError
-from mjx_biped.tasks.online import env, task
+from mjx_biped.tasks.online import env, physics, task
 from mjx_biped.tasks.online.config import DT, OnlineConfig
 from mjx_biped.viz import plots
 
@@ -49,13 +50,17 @@ def init_robots(config: OnlineConfig, online: env.Online, settings: task.Setting
     return online.init(keys, settings)
 
 
-def _check_memory(config: OnlineConfig, online: env.Online) -> None:
-    """Refuses a batch that cannot fit, from one robot per group (``--chains`` times that state and settings)."""
+def robot_bytes(config: OnlineConfig, online: env.Online) -> float:
+    """Bytes of one robot's state and settings (shapes only: nothing is allocated)."""
     one = dataclasses.replace(config, chains=1)
     settings = one.settings()
-    per_robot = resources.nbytes((jax.eval_shape(lambda: init_robots(one, online, settings)), settings))
-    resources.check(per_robot * config.chains, f"{config.chains * len(config.groups()):,} robots",
-                    "use fewer --chains")
+    return resources.nbytes((jax.eval_shape(lambda: init_robots(one, online, settings)), settings)) / len(one.groups())
+
+
+def _check_memory(config: OnlineConfig, online: env.Online) -> None:
+    """Refuses a batch that cannot fit (``robot_bytes`` times the robots)."""
+    robots = config.chains * len(config.groups())
+    resources.check(robot_bytes(config, online) * robots, f"{robots:,} robots", "use fewer --chains")
 
 
 def run_directory(run_dir: str | pathlib.Path) -> rundir.RunDir:
@@ -194,10 +199,22 @@ def closing_table(config: OnlineConfig, robots: env.Robot, cycles: int) -> list[
     return table
 
 
+# trajectory.npz's column names: ``joints``/``command`` columns, ``output``/``target`` (the eight networks'),
+# ``motion``'s (a posture of every DOF), ``root`` (the free joint's qpos).
+NAMES = {"joint_names": np.array(model.JOINT_NAMES), "net_joints": np.array(task.NET_JOINTS),
+         "dof_names": np.array(model.DOF_NAMES), "root_names": np.array(["x", "y", "z", "qw", "qx", "qy", "qz"])}
+
+
 def finish(run_dir: pathlib.Path, config: OnlineConfig, robots: env.Robot, settings: task.Settings,
            cycles: int) -> list[dict]:
     """Writes groups.csv, buffer.npz, trajectory.npz, the figures and, last, summary.csv; returns the closing
-    table."""
+    table.
+
+    ``trajectory.npz`` holds every ``env.Record`` field ``[T, R, ...]``, the float64 physics state after each
+    sample (``time``, ``qpos``, ``qvel``, ``warmstart``: natively MuJoCo's own, bit for bit, so an
+    independent MuJoCo re-drives a robot from any sample with the ``command`` of the samples that follow
+    when ``record_every`` is 1), each robot's ``motion`` postures ``[R, N, DOFs]`` and the column names.
+    """
     r = jax.tree.map(np.asarray, robots._replace(data=None, chain=robots.chain._replace(key=None)))
     names = [g[0] for g in config.groups() for _ in range(config.chains)]
     rows = []
@@ -214,8 +231,10 @@ def finish(run_dir: pathlib.Path, config: OnlineConfig, robots: env.Robot, setti
         tmp, format=formats.tag("buffer"), x=r.buffer.x, y=r.buffer.y, kept=kept, group=np.array(names)))
     records = read_records(run_dir)
     if records:
+        state = physics.decode(config.physics, records.pop("restart"))
         rundir.atomic_write(run_dir / "trajectory.npz", lambda tmp: np.savez_compressed(
-            tmp, format=formats.tag("trajectory"), group=np.array(names), dt=DT, **records))
+            tmp, format=formats.tag("trajectory"), group=np.array(names), dt=DT, physics=config.physics,
+            **records, **state, motion=np.asarray(settings.motion), **NAMES))
         plots.online_figures(records, names, run_dir, delta_c=config.delta_c)
     rundir.write_csv(run_dir / "summary.csv", SUMMARY_FIELDS, rows)  # last: it marks a finished run
     return table
