@@ -165,12 +165,15 @@ class Env:
                           jnp.maximum(robot.worst_excursion, kinematics.excursion(obs.com)))
         # Algorithm 3: learn the current target once (Algorithm 4 keeps the pair); then the physics moves to it.
         t = self.task_for(robot, obs, single, settings)
-        chain, learned_now = task.learn(self.kernel.step, self.energy, robot.chain, robot.learned, t, settings)
+        running = robot.status == Verdict.RUNNING
+        # A robot with a verdict anneals no more: its lane of the batch's SA loop would keep the loop at
+        # max_epochs every cycle for a result the freeze below throws away.
+        chain, learned_now = task.learn(self.kernel.step, self.energy, robot.chain, robot.learned | ~running, t,
+                                        settings)
         out = self.outputs(chain.params, t.x)
         accepted = jnp.where(learned_now, out, robot.accepted)
         learned = robot.learned | learned_now
         dc = settings.delta_c
-        running = robot.status == Verdict.RUNNING
         buffer = task.push(robot.buffer, t.x, out, running & learned_now)
         # Algorithm 5 moves the support ankles' offsets; every set-point ramps by at most Δc.
         balance = robot.balance + jnp.where(right_loaded, 0.0, task.ankle_rule(
