@@ -11,8 +11,6 @@ compared, such as Δc or the ankle rule's gain).
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 import warnings
 from typing import NamedTuple
@@ -21,7 +19,7 @@ import numpy as np
 
 from mjx_biped.robot import perturbation
 from mjx_biped.runs.rundir import atomic_write, write_text
-from mjx_biped.sweep.report import Setting, cell_text, common_fields, gather, varied_fields
+from mjx_biped.sweep.report import Setting, common_fields, gather, summary_csv, varied_fields
 from mjx_biped.sweep.spec import Sweep, show
 from mjx_biped.sweep.stats import wilson
 from mjx_biped.tasks.online.config import DT
@@ -86,17 +84,6 @@ def summary_row(c: Setting) -> dict:
             "sa_epochs_median": float(np.median(d["sa_epochs"])), "sa_epochs_mean": float(np.mean(d["sa_epochs"])),
             "targets_learned_median": float(np.median(d["targets"])), "targets": int(d["n_targets"]),
             "cycles_run": int(d["cycles_run"])}
-
-
-def summary_csv(sweep: Sweep, cells: list[Setting], rows: list[dict]) -> str:
-    varied = varied_fields(sweep)
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["setting", "label", *varied, *SUMMARY_STATS])
-    for c, row in zip(cells, rows):
-        w.writerow([c.index, c.label, *(cell_text(getattr(c.config, f)) for f in varied),
-                    *(cell_text(row[k]) for k in SUMMARY_STATS)])
-    return buf.getvalue()
 
 
 # ---------------------------------------------------------------- the envelope
@@ -288,7 +275,7 @@ def write_outputs(sweep: Sweep, groups, results: dict[str, dict]) -> list[str]:
     out = sweep.out
     cells = gather(sweep, groups, results)
     rows = [summary_row(c) for c in cells]
-    write_text(out / "summary.csv", summary_csv(sweep, cells, rows))
+    write_text(out / "summary.csv", summary_csv(sweep, cells, rows, SUMMARY_STATS))
     bands = {}
     for c in cells:
         with warnings.catch_warnings():  # samples where every robot has stopped are NaN

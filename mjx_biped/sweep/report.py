@@ -106,14 +106,15 @@ def cell_text(x) -> str:
     return str(x)
 
 
-def summary_csv(sweep: Sweep, settings: list[Setting], rows: list[dict]) -> str:
+def summary_csv(sweep: Sweep, settings: list[Setting], rows: list[dict], stats: tuple[str, ...] = SUMMARY_STATS) -> str:
+    """One row per setting: its index, label and varied fields, then its ``stats`` (offline: ``SUMMARY_STATS``)."""
     varied = varied_fields(sweep)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["setting", "label", *varied, *SUMMARY_STATS])
+    w.writerow(["setting", "label", *varied, *stats])
     for s, row in zip(settings, rows):
         w.writerow([s.index, s.label, *(cell_text(getattr(s.config, f)) for f in varied),
-                    *(cell_text(row[k]) for k in SUMMARY_STATS)])
+                    *(cell_text(row[k]) for k in stats)])
     return buf.getvalue()
 
 
