@@ -96,8 +96,7 @@ def stages(robots: int, repeats: int) -> dict[str, float]:
         f = scan_of(step)
         out[name] = timed(lambda: jax.block_until_ready(f(robots0.data)), repeats)
 
-    still = physics.Physics(name="native", init=nat.init, step=lambda d, c, pp: (d, jnp.bool_(True)),
-                            sensed=nat.sensed, gravity=nat.gravity)
+    still = nat._replace(step=lambda d, c, pp: (d, jnp.bool_(True)))
     nosa = settings._replace(max_epochs=jnp.zeros_like(settings.max_epochs))
     for name, phys, s in (("loop, no physics, no SA", still, nosa), ("loop, no SA", nat, nosa),
                           ("loop (SA as configured)", nat, settings)):

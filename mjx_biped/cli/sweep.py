@@ -77,6 +77,9 @@ def main(argv: list[str] | None = None) -> int:
         devices.use_cpu_cores()
         join_cluster(ns, PROG)
         main_process = distributed.is_main()
+        if sweep.task == "online" and distributed.process_count() > 1:
+            raise SweepError("online sweeps run in one process (the online loop is not on the distributed runtime "
+                             "yet): drop --num-processes")
         distributed.check_same(f"{sweep.text}\n{sweep.out}\n{ns.max_groups}", "sweeps")
         for g in plan(sweep):
             distributed.check_divides(g.static.chains, f"group {g.id}'s chains")

@@ -31,6 +31,11 @@ def tag(kind: str, version: int | None = None) -> str:
     return f"{kind}/{VERSIONS[kind] if version is None else version}"
 
 
+def check_npz(f, kind: str, path: object) -> None:
+    """``check`` of an open ``.npz`` (``np.load``) written with ``tag(kind)`` under ``KEY``."""
+    check(f[KEY][()] if KEY in f else None, kind, path)
+
+
 def check(found: object, kind: str, path: object, version: int | None = None) -> None:
     """Refuses (``ConfigError``, one line naming ``path``) a file whose tag ``found`` is not ``tag(kind, version)``.
 

@@ -302,6 +302,10 @@ class RunDir:
     def __truediv__(self, name: str) -> pathlib.Path:
         return self.path / name
 
+    def summarised(self) -> bool:
+        """Whether the run's end ran to completion: it writes ``summary.csv`` last, so that marks a finished run."""
+        return (self.path / "summary.csv").is_file()
+
     def checkpoints(self, create: bool = True) -> Checkpoints:
         """The run's checkpoints; ``create=False`` (for reading) refuses a run without any."""
         return Checkpoints(self.path / "checkpoints", create=create)

@@ -10,7 +10,6 @@ outputs come from ``report`` and ``online_report``.
 
 from __future__ import annotations
 
-import functools
 import pathlib
 import time
 from typing import Callable, NamedTuple
@@ -25,15 +24,6 @@ from mjx_biped.sweep.spec import Sweep
 from mjx_biped.tasks.offline import training
 from mjx_biped.tasks.online import env
 from mjx_biped.tasks.online import training as online_training
-
-
-@functools.cache
-def _engine(static: training.RunConfig):
-    """The compiled runner and batched report of a static shape (built once per process)."""
-    import jax
-
-    runner, report_fn = training.make_engine(static)
-    return runner, jax.jit(jax.vmap(jax.vmap(report_fn, (0, None)), (0, 0)))
 
 
 def _counts_dtype(k: int):
@@ -55,7 +45,8 @@ def run_group(sweep: Sweep, group: Group, on_chunk: Callable[[int], None] = lamb
 
     members = group.members + group.members[-1:] * (group.slots - len(group.members))
     runs = run_configs(sweep, members)
-    runner, report = _engine(group.static)
+    runner, report_fn = training.make_engine(group.static)  # built once per static shape
+    report = training.batch_report(report_fn)
     stack = lambda trees: jax.tree.map(lambda *xs: jnp.concatenate(xs, 0), *trees)
     settings, state = (stack(parts) for parts in zip(*(training.start(c, runner) for c in runs)))
     static = group.static

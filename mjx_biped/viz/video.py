@@ -89,7 +89,7 @@ def load_trajectory(run_dir: str | pathlib.Path) -> dict[str, np.ndarray]:
     try:
         with np.load(path) as f:
             try:
-                formats.check(f[formats.KEY][()] if formats.KEY in f else None, "trajectory", path)
+                formats.check_npz(f, "trajectory", path)
             except ConfigError as err:
                 raise VideoError(str(err)) from None
             missing = [k for k in KEYS if k not in f]

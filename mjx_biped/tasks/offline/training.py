@@ -312,7 +312,7 @@ def train(config: RunConfig, run_dir: str | pathlib.Path, resume: bool = False,
     if resume:
         with rd.checkpoints(create=False) as ckpt:
             state = ckpt.restore(abstract)
-        finished = _epoch_of(state) == config.epochs and (rd / "summary.csv").is_file()
+        finished = _epoch_of(state) == config.epochs and rd.summarised()
         if not finished:
             rd.resume(config, _epoch_of(state), config.epochs, "epoch", "--epochs")
     else:

@@ -72,9 +72,7 @@ class OnlineConfig(JsonConfig):
     chunk_cycles: int = param(1000, low=1, resumable=True,
                               help="cycles per compiled chunk (progress granularity), a multiple of --record-every")
     checkpoint_every: int = param(5000, low=1, resumable=True, help="cycles between orbax checkpoints")
-    watchdog_minutes: float = param(30.0, low=0.0, resumable=True, identity=False,
-                                    help="stop with one line and exit code 3 if one chunk (its compile included) runs "
-                                         "longer than this: a hang; 0 = never")
+    watchdog_minutes: float = like(RunConfig, "watchdog_minutes", 30.0)
 
     def validate(self) -> None:
         """Raises ``ConfigError`` with a one-line message naming the bad option (the declarations, then these rules)."""

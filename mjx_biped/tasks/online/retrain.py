@@ -43,7 +43,7 @@ def load_pairs(run_dir: str | pathlib.Path) -> tuple[np.ndarray, np.ndarray]:
         raise ConfigError(f"{path} not found: retraining needs a finished online run")
     try:
         with np.load(path) as buf:
-            formats.check(buf[formats.KEY][()] if formats.KEY in buf else None, "buffer", path)
+            formats.check_npz(buf, "buffer", path)
             xs, ys, kept = buf["x"], buf["y"], buf["kept"]
         x = np.concatenate([b[:k] for b, k in zip(xs, kept)])
         y = np.concatenate([b[:k] for b, k in zip(ys, kept)])

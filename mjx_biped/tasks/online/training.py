@@ -105,11 +105,6 @@ def decided(robots: env.Robot) -> bool:
     return not (np.asarray(robots.status) == task.Verdict.RUNNING).any()
 
 
-def _summarised(run_dir: pathlib.Path) -> bool:
-    """``finish`` has run to its end (it writes ``summary.csv`` last)."""
-    return (run_dir / "summary.csv").is_file()
-
-
 def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False, overwrite: bool = False,
         progress: bool = True, params: jax.Array | None = None) -> Result:
     """Runs (or resumes) online training into ``run_dir``; see the module docstring for its files.
@@ -133,7 +128,7 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
     settings = config.settings()
     if resume:
         robots, cycle = restore(rd.path, config, online, settings)
-        if (cycle >= config.max_cycles or decided(robots)) and _summarised(rd.path):
+        if (cycle >= config.max_cycles or decided(robots)) and rd.summarised():
             # A finished run: nothing to run or write (its files stay byte for byte as they are).
             return Result(run_dir=rd.path, config=config, robots=robots, seconds=0.0, cycles_run=0,
                           table=closing_table(config, robots, cycle), finished=True)
