@@ -32,7 +32,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from mjx_biped.robot import model, native
+from mjx_biped.robot import model, native, native_ffi
 from mjx_biped.robot.perturbation import Overrides, Perturbation, gravity
 
 BACKENDS = ("auto", "native", "mjx")
@@ -144,55 +144,85 @@ def chunk_robots(nstate: int) -> int:
     return max(1, (ASYNC_COPY_BYTES - 1) // (8 * nstate))
 
 
-def make_native(m: mujoco.MjModel, threads: int | None = None) -> Physics:
-    """Native MuJoCo through ``native.Stepper``, one host call per chunk of a batched step."""
-    stepper = native.Stepper(m, native_threads() if threads is None else threads)
+def _host_step(stepper: native.Stepper, m: mujoco.MjModel):
+    """``host(tilt, added_mass, state, warm, ctrl, sensordata, qpos) -> (NativeData, ok)`` for ``pure_callback``:
+    ``stepper.step`` of the batch, the robots it could not step left as they were."""
     qpos = slice(1, 1 + m.nq)  # in the state vector (time, qpos, qvel)
-    shape = NativeData(state=jax.ShapeDtypeStruct((2 * stepper.nstate,), jnp.uint32),
-                       warmstart=jax.ShapeDtypeStruct((2 * m.nv,), jnp.uint32),
-                       sensordata=jax.ShapeDtypeStruct((m.nsensordata,), jnp.float32),
-                       qpos=jax.ShapeDtypeStruct((m.nq,), jnp.float32))
 
-    def batched(lead: tuple[int, ...], state: np.ndarray, warm: np.ndarray, sensordata: np.ndarray):
-        """The host's float64 results as ``NativeData`` leaves with the leading batch shape ``lead``."""
-        out = NativeData(state=_bits(state), warmstart=_bits(warm), sensordata=sensordata.astype(np.float32),
-                         qpos=state[:, qpos].astype(np.float32))
-        return jax.tree.map(lambda x: x.reshape(*lead, *x.shape[1:]), out)
-
-    def host_init(tilt, added_mass):
-        return batched(tilt.shape, *stepper.initial(tilt, added_mass))
-
-    def host_step(tilt, added_mass, state, warm, ctrl):
+    def host(tilt, added_mass, state, warm, ctrl, sensordata, qpos_old):
         flat = lambda x: np.asarray(x).reshape(-1, x.shape[-1])
-        new, warm, sensordata, ok = stepper.step(tilt, added_mass, _f64(flat(state)), _f64(flat(warm)),
-                                                 flat(ctrl).astype(np.float64))
-        return batched(tilt.shape, new, warm, sensordata), ok.reshape(tilt.shape)
+        new, warm_new, sd, ok = stepper.step(tilt, added_mass, _f64(flat(state)), _f64(flat(warm)),
+                                             flat(ctrl).astype(np.float64))
+        keep = lambda a, b: np.where(ok[:, None], a, flat(b)).reshape(b.shape)
+        out = NativeData(state=keep(_bits(new), state), warmstart=keep(_bits(warm_new), warm),
+                         sensordata=keep(sd.astype(np.float32), sensordata),
+                         qpos=keep(new[:, qpos].astype(np.float32), qpos_old))
+        return out, ok.reshape(tilt.shape)
 
-    def init(p: Perturbation) -> NativeData:
-        return jax.pure_callback(host_init, shape, p.tilt, p.added_mass, vmap_method="broadcast_all")
+    return host
 
-    chunk = chunk_robots(stepper.nstate)
+
+def _callback_step(stepper: native.Stepper, m: mujoco.MjModel, shape: NativeData):
+    """The batched step through ``jax.pure_callback``: one host call per chunk of at most ``chunk_robots``."""
+    host, chunk = _host_step(stepper, m), chunk_robots(stepper.nstate)
 
     def call(lead: tuple[int, ...], *args):
         out = (jax.tree.map(lambda s: jax.ShapeDtypeStruct((*lead, *s.shape), s.dtype), shape),
                jax.ShapeDtypeStruct(lead, jnp.bool_))
-        return jax.pure_callback(host_step, out, *args, vmap_method="broadcast_all")
+        return jax.pure_callback(host, out, *args, vmap_method="broadcast_all")
 
     @jax.custom_batching.custom_vmap
-    def native_step(tilt, added_mass, state, warm, ctrl):
-        return call((), tilt, added_mass, state, warm, ctrl)
+    def step(*args):
+        return call((), *args)
 
-    @native_step.def_vmap
-    def native_step_batched(size, is_batched, *args):
+    @step.def_vmap
+    def step_batched(size, is_batched, *args):
         """One host call per chunk of at most ``chunk`` robots (``chunk_robots``)."""
         args = [x if b else jnp.broadcast_to(x, (size, *x.shape)) for x, b in zip(args, is_batched)]
         parts = [call((min(chunk, size - i),), *(x[i:i + chunk] for x in args)) for i in range(0, size, chunk)]
         out = jax.tree.map(lambda *x: jnp.concatenate(x), *parts)
         return out, jax.tree.map(lambda _: True, out)
 
+    return step
+
+
+def _ffi_step(stepper: native.Stepper, lib, shape: NativeData):
+    """The batched step as the custom call ``native_ffi.TARGET``: the whole batch in C, no Python, no copies."""
+    context = np.int64(native_ffi.context(lib, stepper))
+    flat = jax.tree.leaves(shape)
+    call = jax.ffi.ffi_call(native_ffi.TARGET, (*flat, jax.ShapeDtypeStruct((), jnp.bool_)),
+                            vmap_method="broadcast_all")
+
+    def step(*args):
+        *out, ok = call(*args, context=context)
+        return NativeData(*out), ok
+
+    return step
+
+
+def make_native(m: mujoco.MjModel, threads: int | None = None, ffi: bool = True) -> Physics:
+    """Native MuJoCo through ``native.Stepper``'s step: the custom call where it builds (``ffi``), else
+    ``jax.pure_callback``; the two give the same bits."""
+    stepper = native.Stepper(m, native_threads() if threads is None else threads)
+    shape = NativeData(state=jax.ShapeDtypeStruct((2 * stepper.nstate,), jnp.uint32),
+                       warmstart=jax.ShapeDtypeStruct((2 * m.nv,), jnp.uint32),
+                       sensordata=jax.ShapeDtypeStruct((m.nsensordata,), jnp.float32),
+                       qpos=jax.ShapeDtypeStruct((m.nq,), jnp.float32))
+    lib = native_ffi.library() if ffi else None
+    native_step = _ffi_step(stepper, lib, shape) if lib else _callback_step(stepper, m, shape)
+
+    def host_init(tilt, added_mass):
+        state, warm, sensordata = stepper.initial(tilt, added_mass)
+        out = NativeData(state=_bits(state), warmstart=_bits(warm), sensordata=sensordata.astype(np.float32),
+                         qpos=state[:, 1:1 + m.nq].astype(np.float32))
+        return jax.tree.map(lambda x: x.reshape(*tilt.shape, *x.shape[1:]), out)
+
+    def init(p: Perturbation) -> NativeData:
+        return jax.pure_callback(host_init, shape, p.tilt, p.added_mass, vmap_method="broadcast_all")
+
     def step(d: NativeData, ctrl: jax.Array, p: Perturbation) -> tuple[NativeData, jax.Array]:
-        new, finite = native_step(p.tilt, p.added_mass, d.state, d.warmstart, ctrl)
-        return _keep_finite(new, d, finite), finite
+        f32 = lambda x: jnp.asarray(x, jnp.float32)
+        return native_step(f32(p.tilt), f32(p.added_mass), d.state, d.warmstart, f32(ctrl), d.sensordata, d.qpos)
 
     g = float(-m.opt.gravity[2])
     return Physics(name="native", init=init, step=step, sensed=lambda d: (d.sensordata, d.qpos),
