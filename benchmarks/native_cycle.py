@@ -6,15 +6,19 @@ another, median of repeats:
 
 - ``rollout``: ``native.Stepper.step`` called from Python (``mujoco.rollout`` for
   the batch, one ``mj_step`` each, and the warm start / reset check);
+- ``Batch``: the same step with ``mujoco.batch.Batch`` from Python (the state,
+  warm start and controls written into its rows, one ``step()``, the rows and
+  sensordata read back), the alternative to ``rollout`` that issue 9 names;
 - ``no-op callback``: a compiled ``lax.scan`` whose vmapped body is a
   ``jax.pure_callback`` (``vmap_method="broadcast_all"``) with the native step's
   operands and results that returns preallocated arrays: the round trip into
   Python and back;
-- ``physics step``: the scan of the vmapped ``physics.make_native`` step alone
-  (callback, conversions, rollout);
+- ``physics step``: the scan of the vmapped ``physics.make_native`` step alone,
+  through ``jax.pure_callback`` (callback, conversions, rollout) and as the FFI
+  custom call (``robot/native_step.cc``: the batch in C, no Python);
 - ``loop, no physics``: the loop without SA (``max_epochs = 0``) with a step
   that leaves the physics as it is: observer, networks, ankle rule, verdicts;
-- ``loop, no SA``: the same with the native step;
+- ``loop, no SA``: the same with the native step (the custom call);
 - ``loop``: SA as ``OnlineConfig()`` configures it (the first targets: the
   robots anneal).
 
@@ -53,6 +57,26 @@ def timed(fn, repeats: int) -> float:
     return statistics.median(out)
 
 
+def bare_batch(stepper, tilt, mass):
+    """``step(state, warm, ctrl)``: one ``mujoco.batch.Batch`` step of the robots from Python, as
+    ``Stepper.step`` (state rows in, rows and sensordata out; MuJoCo's own warm start)."""
+    import mujoco
+    from mujoco import batch
+
+    b = batch.Batch(stepper.m, len(tilt), nthread=stepper.threads)
+    b.set_models(stepper.models(tilt, mass))
+    n, nv = stepper.nstate, stepper.m.nv
+    (w, _), (c, nu) = (b._component(x) for x in (mujoco.mjtState.mjSTATE_WARMSTART, mujoco.mjtState.mjSTATE_CTRL))
+    sensordata = b.bind("sensordata")
+
+    def step(state, warm, ctrl):
+        b.state[:, :n], b.state[:, w:w + nv], b.state[:, c:c + nu] = state, warm, ctrl
+        b.step()
+        return b.state[:, :n].copy(), b.state[:, w:w + nv].copy(), sensordata.copy()
+
+    return step
+
+
 def stages(robots: int, repeats: int) -> dict[str, float]:
     """µs per cycle of each stage for ``robots`` robots."""
     import jax
@@ -80,6 +104,9 @@ def stages(robots: int, repeats: int) -> dict[str, float]:
     tilt, mass, c64 = np.asarray(p.tilt), np.asarray(p.added_mass), np.asarray(ctrl, np.float64)
     out["rollout (Stepper.step from Python)"] = timed(
         lambda: [stepper.step(tilt, mass, state, warm, c64) for _ in range(CYCLES)], repeats)
+    batch_step = bare_batch(stepper, tilt, mass)
+    out["Batch (mujoco.batch from Python)"] = timed(
+        lambda: [batch_step(state, warm, c64) for _ in range(CYCLES)], repeats)
 
     shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), robots0.data)
     ready = jax.tree.map(np.asarray, robots0.data), np.ones(robots, bool)
@@ -92,7 +119,9 @@ def stages(robots: int, repeats: int) -> dict[str, float]:
         body = jax.vmap(step)
         return jax.jit(lambda d: jax.lax.scan(lambda d, _: (body(d, ctrl, p)[0], None), d, None, length=CYCLES)[0])
 
-    for name, step in (("no-op callback", noop_step), ("physics step (callback + conversions + rollout)", nat.step)):
+    callback = physics.make_native(m, ffi=False)
+    for name, step in (("no-op callback", noop_step), ("physics step (callback + conversions + rollout)", callback.step),
+                       ("physics step (FFI custom call)", nat.step)):
         f = scan_of(step)
         out[name] = timed(lambda: jax.block_until_ready(f(robots0.data)), repeats)
 
@@ -120,15 +149,17 @@ def render(results: dict[int, dict[str, float]], command: str, load: tuple) -> s
         lines.append(f"| {n} | " + " | ".join(f"{v[n]:,.0f} | {v[n] / r:,.1f}" for r, v in results.items()) + " |")
     lines.append("")
     for r, v in results.items():
-        cb = v["no-op callback"]
-        conv = v["physics step (callback + conversions + rollout)"] - cb - v["rollout (Stepper.step from Python)"]
+        bare, ffi = v["rollout (Stepper.step from Python)"], v["physics step (FFI custom call)"]
         sa = v["loop (SA as configured)"] - v["loop, no SA"]
-        lines.append(f"- {r} robots, the loop with SA {v['loop (SA as configured)']:,.0f} µs per cycle = controller "
-                     f"(observer, networks, ankle rule, verdicts) {v['loop, no physics, no SA']:,.0f} + callback "
-                     f"round trip {cb:,.0f} + conversions {conv:,.0f} + rollout "
-                     f"{v['rollout (Stepper.step from Python)']:,.0f} + SA {sa:,.0f} (the stages' sum against the "
-                     f"whole: {v['loop, no physics, no SA'] + v['physics step (callback + conversions + rollout)']:,.0f}"
-                     f" vs {v['loop, no SA']:,.0f} without SA).")
+        lines.append(f"- {r} robots: bare rollout against the loop without SA {bare / v['loop, no SA']:.2f}x, with SA "
+                     f"{bare / v['loop (SA as configured)']:.2f}x; the physics step in the loop against bare rollout: "
+                     f"custom call {bare / ffi:.2f}x, pure_callback "
+                     f"{bare / v['physics step (callback + conversions + rollout)']:.2f}x; bare Batch against bare "
+                     f"rollout {bare / v['Batch (mujoco.batch from Python)']:.2f}x. The loop with SA "
+                     f"{v['loop (SA as configured)']:,.0f} µs per cycle = controller (observer, networks, ankle rule, "
+                     f"verdicts) {v['loop, no physics, no SA']:,.0f} + physics step {ffi:,.0f} + SA {sa:,.0f} (the "
+                     f"stages' sum against the whole: {v['loop, no physics, no SA'] + ffi:,.0f} vs "
+                     f"{v['loop, no SA']:,.0f} without SA).")
     lines += ["", f"- load average (1, 5, 15 min) before / after: {load[0]} / {load[1]}; jax {jax.__version__}",
               f"- code: {code_version()}; command: `{command}`", END]
     return "\n".join(lines)
