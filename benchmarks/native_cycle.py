@@ -4,11 +4,15 @@ Every stage runs the same robots (clean, on the frontal motion, from
 ``training.init_robots``) for the same cycles, in one process, one after
 another, median of repeats:
 
-- ``rollout``: ``native.Stepper.step`` called from Python (``mujoco.rollout`` for
-  the batch, one ``mj_step`` each, and the warm start / reset check);
+- ``rollout``: bare native MuJoCo, issue 9's yardstick: one ``mujoco.rollout.Rollout``
+  call from Python (2 threads, persistent pool) stepping the batch one
+  ``mj_step`` each from the given states and warm starts;
 - ``Batch``: the same step with ``mujoco.batch.Batch`` from Python (the state,
   warm start and controls written into its rows, one ``step()``, the rows and
   sensordata read back), the alternative to ``rollout`` that issue 9 names;
+- ``Stepper.step``: ``native.Stepper.step`` from Python (that ``Batch`` step,
+  the warm start recovered, the reset check): the host side of the
+  ``pure_callback`` path;
 - ``no-op callback``: a compiled ``lax.scan`` whose vmapped body is a
   ``jax.pure_callback`` (``vmap_method="broadcast_all"``) with the native step's
   operands and results that returns preallocated arrays: the round trip into
@@ -57,6 +61,17 @@ def timed(fn, repeats: int) -> float:
     return statistics.median(out)
 
 
+def bare_rollout(stepper, tilt, mass):
+    """``step(state, warm, ctrl)``: one ``mujoco.rollout`` step of the robots from Python (a persistent pool)."""
+    import mujoco
+    from mujoco import rollout
+
+    pool, datas = rollout.Rollout(nthread=stepper.threads), [mujoco.MjData(stepper.m) for _ in range(stepper.threads)]
+    models = stepper.models(tilt, mass)
+    return lambda state, warm, ctrl: pool.rollout(models, datas, state, ctrl[:, None, :], nstep=1,
+                                                  initial_warmstart=warm)
+
+
 def bare_batch(stepper, tilt, mass):
     """``step(state, warm, ctrl)``: one ``mujoco.batch.Batch`` step of the robots from Python, as
     ``Stepper.step`` (state rows in, rows and sensordata out; MuJoCo's own warm start)."""
@@ -102,11 +117,10 @@ def stages(robots: int, repeats: int) -> dict[str, float]:
     state = np.ascontiguousarray(stepper_data.state).view(np.float64)
     warm = np.ascontiguousarray(stepper_data.warmstart).view(np.float64)
     tilt, mass, c64 = np.asarray(p.tilt), np.asarray(p.added_mass), np.asarray(ctrl, np.float64)
-    out["rollout (Stepper.step from Python)"] = timed(
-        lambda: [stepper.step(tilt, mass, state, warm, c64) for _ in range(CYCLES)], repeats)
-    batch_step = bare_batch(stepper, tilt, mass)
-    out["Batch (mujoco.batch from Python)"] = timed(
-        lambda: [batch_step(state, warm, c64) for _ in range(CYCLES)], repeats)
+    for name, one in (("rollout (mujoco.rollout from Python)", bare_rollout(stepper, tilt, mass)),
+                      ("Batch (mujoco.batch from Python)", bare_batch(stepper, tilt, mass)),
+                      ("Stepper.step from Python", lambda s, w, c: stepper.step(tilt, mass, s, w, c))):
+        out[name] = timed(lambda: [one(state, warm, c64) for _ in range(CYCLES)], repeats)
 
     shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), robots0.data)
     ready = jax.tree.map(np.asarray, robots0.data), np.ones(robots, bool)
@@ -149,13 +163,14 @@ def render(results: dict[int, dict[str, float]], command: str, load: tuple) -> s
         lines.append(f"| {n} | " + " | ".join(f"{v[n]:,.0f} | {v[n] / r:,.1f}" for r, v in results.items()) + " |")
     lines.append("")
     for r, v in results.items():
-        bare, ffi = v["rollout (Stepper.step from Python)"], v["physics step (FFI custom call)"]
+        bare, ffi = v["rollout (mujoco.rollout from Python)"], v["physics step (FFI custom call)"]
         sa = v["loop (SA as configured)"] - v["loop, no SA"]
         lines.append(f"- {r} robots: bare rollout against the loop without SA {bare / v['loop, no SA']:.2f}x, with SA "
                      f"{bare / v['loop (SA as configured)']:.2f}x; the physics step in the loop against bare rollout: "
                      f"custom call {bare / ffi:.2f}x, pure_callback "
                      f"{bare / v['physics step (callback + conversions + rollout)']:.2f}x; bare Batch against bare "
-                     f"rollout {bare / v['Batch (mujoco.batch from Python)']:.2f}x. The loop with SA "
+                     f"rollout {bare / v['Batch (mujoco.batch from Python)']:.2f}x, Stepper.step "
+                     f"{bare / v['Stepper.step from Python']:.2f}x. The loop with SA "
                      f"{v['loop (SA as configured)']:,.0f} µs per cycle = controller (observer, networks, ankle rule, "
                      f"verdicts) {v['loop, no physics, no SA']:,.0f} + physics step {ffi:,.0f} + SA {sa:,.0f} (the "
                      f"stages' sum against the whole: {v['loop, no physics, no SA'] + ffi:,.0f} vs "

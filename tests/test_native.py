@@ -8,6 +8,7 @@ backend's loop compiles once for the whole suite.
 import dataclasses
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 
@@ -16,11 +17,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from mujoco import mjx
+from mujoco import mjx, rollout
 from test_balance import CHUNK, CONFIG
 
 from mjx_biped.cli import online as online_cli
-from mjx_biped.robot import model, native, perturbation
+from mjx_biped.robot import model, native, native_ffi, perturbation
 from mjx_biped.tasks.online import env, physics, task, training
 
 NATIVE = dataclasses.replace(CONFIG, physics="native")
@@ -92,6 +93,78 @@ def test_perturbed_models_and_divergence(mj_model):
     state[1, 1 + mj_model.nq] = np.nan  # a NaN velocity: MuJoCo resets the robot; the step reports it
     _, _, _, ok = stepper.step(np.zeros(2), np.zeros(2), state, warm, np.zeros((2, mj_model.nu)))
     np.testing.assert_array_equal(ok, [True, False])
+
+
+def _groups_and_a_diverging_robot(m: mujoco.MjModel, n: int):
+    """``n`` robots (clean, tilted, loaded in turn) with set-points off the pose, and their initial physics with
+    robot 1's velocity NaN (MuJoCo resets it: its step fails and it keeps its old values)."""
+    i = np.arange(n)
+    p = perturbation.make(np.where(i % 3 == 1, 1.0, 0.0), np.where(i % 3 == 2, perturbation.PAPER_ADDED_MASS, 0.0))
+    ctrl = jnp.zeros((n, m.nu)).at[:, 0].set(jnp.linspace(0.0, 0.1, n)).at[:, 3].set(0.2)
+    d0 = jax.jit(jax.vmap(physics.make_native(m, ffi=False).init))(p)
+    state = np.asarray(d0.state).copy()
+    state[1].view(np.float64)[1 + m.nq + 3] = np.nan
+    return p, ctrl, d0._replace(state=jnp.asarray(state))
+
+
+def _cycles(nat: physics.Physics, p, ctrl, d0, k: int):
+    step = jax.vmap(nat.step)
+    return jax.jit(lambda d: jax.lax.scan(lambda d, _: step(d, ctrl, p), d, None, length=k))(d0)
+
+
+def test_the_custom_call_steps_as_the_callback_to_the_bit(mj_model):
+    """The FFI custom call (``native_step.cc``) and the ``pure_callback`` path (``Stepper.step``): every state,
+    warm start, sensordata, qpos and verdict of 40 cycles the same bits, for every group and a robot MuJoCo resets
+    (kept as it was, not ok), and ``Stepper`` (mujoco.batch) gives what ``mujoco.rollout`` gave, step for step."""
+    if shutil.which(os.environ.get("CXX", "g++")) is None:
+        pytest.skip("no C++ compiler: the custom call cannot be built here (the fallback has its own test)")
+    assert native_ffi.library() is not None
+    p, ctrl, d0 = _groups_and_a_diverging_robot(mj_model, 7)
+    (da, oka), (db, okb) = (_cycles(physics.make_native(mj_model, ffi=f), p, ctrl, d0, 40) for f in (True, False))
+    for x, y in zip(jax.tree.leaves((da, oka)), jax.tree.leaves((db, okb))):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    ok = np.asarray(okb)
+    assert not ok[:, 1].any() and np.delete(ok, 1, axis=1).all()
+    for x, y in zip(jax.tree.leaves(da), jax.tree.leaves(d0)):  # robot 1 as it was, the others moved
+        np.testing.assert_array_equal(np.asarray(x)[1], np.asarray(y)[1])
+        assert (np.asarray(x)[0] != np.asarray(y)[0]).any()
+    stepper, pool = native.Stepper(mj_model, threads=2), rollout.Rollout(nthread=2)
+    tilt, mass = np.asarray(p.tilt), np.asarray(p.added_mass)
+    state, warm = (np.asarray(x)[[0, 2, 3]].view(np.float64) for x in (d0.state, d0.warmstart))
+    c = np.asarray(ctrl, np.float64)[[0, 2, 3]]
+    models, datas = stepper.models(tilt[[0, 2, 3]], mass[[0, 2, 3]]), [mujoco.MjData(mj_model) for _ in range(2)]
+    for _ in range(40):
+        ref, sensordata = pool.rollout(models, datas, state, c[:, None], nstep=1, initial_warmstart=warm)
+        new, warm, sd, _ = stepper.step(tilt[[0, 2, 3]], mass[[0, 2, 3]], state, warm, c)
+        np.testing.assert_array_equal(new, ref[:, 0])
+        np.testing.assert_array_equal(sd, sensordata[:, 0])
+        state = new
+
+
+FALLBACK = """
+import jax, numpy as np
+from mjx_biped.robot import model, native_ffi, perturbation
+from mjx_biped.tasks.online import physics
+m = model.load()
+nat = physics.make_native(m)
+assert native_ffi.library() is None
+p = perturbation.make(0.0, 0.0)
+d, ok = jax.jit(nat.step)(nat.init(p), jax.numpy.zeros(m.nu), p)
+assert bool(ok) and np.asarray(d.state).view(np.float64)[0] == m.opt.timestep
+print("ok")
+"""
+
+
+def test_without_a_compiler_the_native_step_falls_back_with_one_line(tmp_path):
+    """Where the custom call cannot be built (here: no compiler), one line says so and ``pure_callback`` steps."""
+    env_vars = {**os.environ, "PYTHONPATH": str(pathlib.Path(__file__).resolve().parents[1]),
+                "CXX": str(tmp_path / "no-such-compiler"), "MJX_BIPED_CACHE": str(tmp_path / "cache")}
+    out = subprocess.run([sys.executable, "-c", FALLBACK], capture_output=True, text=True, timeout=240, env=env_vars)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.splitlines()[-1] == "ok"
+    notice = [x for x in out.stderr.splitlines() if x.startswith("mjx_biped:")]
+    assert len(notice) == 1 and "could not be built" in notice[0] and "pure_callback" in notice[0], out.stderr
+    assert not list((tmp_path / "cache").glob("*.so"))
 
 
 def test_one_observer_reads_both_engines_alike(mj_model):
@@ -251,30 +324,32 @@ from mjx_biped.engine import runner
 from mjx_biped.robot import model, native, perturbation
 from mjx_biped.tasks.online import physics
 m, n = model.load(), 2 * (physics.chunk_robots(native.Stepper(model.load()).nstate) + 22)  # 2 chunks per device
-nat = physics.make_native(m)
 p = perturbation.make(np.zeros(n), np.where(np.arange(n) % 2, perturbation.PAPER_ADDED_MASS, 0.0))
 ctrl = jnp.zeros((n, m.nu)).at[:, 0].set(jnp.linspace(0.0, 0.1, n))
-d0 = jax.jit(jax.vmap(nat.init))(p)
-
-def block(state, inputs, k):
-    step = jax.vmap(lambda d, c, pp: nat.step(d, c, pp)[0])
-    return jax.lax.scan(lambda d, _: (step(d, *inputs), None), state, None, length=k)[0], jnp.zeros((1, n))
-
-d = runner.make_batch(block, axis=0, inputs_axis=0, check_vma=False).run(d0, (ctrl, p), 3)[0]
-assert len(jax.local_devices()) == 2
 stepper = native.Stepper(m)
-state, warm = (np.asarray(x).view(np.float64) for x in (d0.state, d0.warmstart))
-tilt, mass = np.asarray(p.tilt), np.asarray(p.added_mass)
-for _ in range(3):
-    state, warm, _, _ = stepper.step(tilt, mass, state, warm, np.asarray(ctrl, np.float64))
-np.testing.assert_array_equal(np.asarray(d.state).view(np.float64), state)
+for ffi in (False, True):
+    nat = physics.make_native(m, ffi=ffi)
+    d0 = jax.jit(jax.vmap(nat.init))(p)
+
+    def block(state, inputs, k):
+        step = jax.vmap(lambda d, c, pp: nat.step(d, c, pp)[0])
+        return jax.lax.scan(lambda d, _: (step(d, *inputs), None), state, None, length=k)[0], jnp.zeros((1, n))
+
+    d = runner.make_batch(block, axis=0, inputs_axis=0, check_vma=False).run(d0, (ctrl, p), 3)[0]
+    assert len(jax.local_devices()) == 2
+    state, warm = (np.asarray(x).view(np.float64) for x in (d0.state, d0.warmstart))
+    tilt, mass = np.asarray(p.tilt), np.asarray(p.added_mass)
+    for _ in range(3):
+        state, warm, _, _ = stepper.step(tilt, mass, state, warm, np.asarray(ctrl, np.float64))
+    np.testing.assert_array_equal(np.asarray(d.state).view(np.float64), state)
 print("ok", n)
 """
 
 
-def test_a_large_batch_is_stepped_in_chunks_on_two_devices():
-    """Over ``chunk_robots`` robots per device, each cycle calls back per chunk: no deadlock (a larger operand
-    hung both devices, physics.ASYNC_COPY_BYTES), and the states are ``Stepper``'s to the bit."""
+def test_a_large_batch_on_two_devices_both_ways():
+    """Over ``chunk_robots`` robots per device: the ``pure_callback`` path calls back per chunk (a larger operand
+    hung both devices, physics.ASYNC_COPY_BYTES) and the custom call takes the device's whole batch; neither
+    hangs, and the states are ``Stepper``'s to the bit."""
     env_vars = {**os.environ, "PYTHONPATH": str(pathlib.Path(__file__).resolve().parents[1])}
     env_vars.pop("XLA_FLAGS", None)
     out = subprocess.run([sys.executable, "-c", CHUNKED], capture_output=True, text=True, timeout=240, env=env_vars)
