@@ -9,13 +9,21 @@ reads both the same way), for a ``Perturbation`` ``p``; the environment
   perturbed model (``perturbation.Overrides``); the accelerator path.
 - ``native``: ``data`` is a ``NativeData``: MuJoCo's float64 full-physics state
   and warm start, kept bit for bit as ``uint32`` pairs (JAX runs in float32),
-  with the float32 sensordata and qpos of the last step.  ``step`` is a
-  ``jax.pure_callback`` whose batching rule (``custom_vmap``) hands it the batch
-  ``[R, ...]`` in chunks of at most ``chunk_robots`` (278 robots: larger operands
-  deadlock two devices, ``ASYNC_COPY_BYTES``): one host call per chunk and cycle,
-  which ``native.Stepper`` steps in MuJoCo's thread pool (``mujoco.rollout``).
-  The loop stays one ``lax.scan`` over cycles, and nothing lives on the host
-  between calls but the compiled models, so checkpoints and ``--resume`` are exact.
+  with the float32 sensordata and qpos of the last step.  ``step`` hands the
+  whole batch ``[R, ...]`` to MuJoCo at once, in one of two ways that give the
+  same bits:
+
+  - an XLA FFI custom call (``robot/native_step.cc``, built at first use by
+    ``robot/native_ffi.py``): the batch stepped in C on MuJoCo's batch thread
+    pool, no Python, no GIL, no copies of the operands;
+  - where that cannot be built, a ``jax.pure_callback`` into ``native.Stepper``
+    (``mujoco.batch``), whose batching rule (``custom_vmap``) calls back in
+    chunks of at most ``chunk_robots`` (278 robots: larger operands deadlock
+    two devices, ``ASYNC_COPY_BYTES``).
+
+  A robot whose step fails keeps its old values, decided on the host.  The loop
+  stays one ``lax.scan`` over cycles, and nothing lives on the host between
+  calls but the compiled models, so checkpoints and ``--resume`` are exact.
 
 ``resolve("auto")`` picks native where JAX runs on the CPU (MuJoCo's C engine
 steps this robot ~3.7x faster than MJX there) and MJX on an accelerator.
