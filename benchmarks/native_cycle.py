@@ -18,8 +18,9 @@ another, median of repeats:
   operands and results that returns preallocated arrays: the round trip into
   Python and back;
 - ``physics step``: the scan of the vmapped ``physics.make_native`` step alone,
-  through ``jax.pure_callback`` (callback, conversions, rollout) and as the FFI
-  custom call (``robot/native_step.cc``: the batch in C, no Python);
+  through ``jax.pure_callback`` (callback, conversions, ``Stepper.step``) and as
+  the FFI custom call (``robot/native_step.cc``: the batch in C, no Python;
+  what the loop uses);
 - ``loop, no physics``: the loop without SA (``max_epochs = 0``) with a step
   that leaves the physics as it is: observer, networks, ankle rule, verdicts;
 - ``loop, no SA``: the same with the native step (the custom call);
@@ -50,15 +51,18 @@ def log(msg: str) -> None:
     print(f"[native_cycle] {msg}", file=sys.stderr, flush=True)
 
 
-def timed(fn, repeats: int) -> float:
-    """Median wall seconds of ``fn()`` over ``repeats`` calls (after one warm-up call)."""
-    fn()
-    out = []
-    for _ in range(repeats):
-        t = time.perf_counter()
+def timed(fns: dict, repeats: int) -> dict[str, float]:
+    """Median wall seconds of each ``fns[name]()`` over ``repeats`` rounds (after one warm-up call each); a
+    round calls every stage once, so that the stages share the machine's load, which shifts on a shared one."""
+    for fn in fns.values():
         fn()
-        out.append(time.perf_counter() - t)
-    return statistics.median(out)
+    out = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            out[name].append(time.perf_counter() - t)
+    return {name: statistics.median(x) for name, x in out.items()}
 
 
 def bare_rollout(stepper, tilt, mass):
@@ -120,7 +124,7 @@ def stages(robots: int, repeats: int) -> dict[str, float]:
     for name, one in (("rollout (mujoco.rollout from Python)", bare_rollout(stepper, tilt, mass)),
                       ("Batch (mujoco.batch from Python)", bare_batch(stepper, tilt, mass)),
                       ("Stepper.step from Python", lambda s, w, c: stepper.step(tilt, mass, s, w, c))):
-        out[name] = timed(lambda: [one(state, warm, c64) for _ in range(CYCLES)], repeats)
+        out[name] = lambda one=one: [one(state, warm, c64) for _ in range(CYCLES)]
 
     shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), robots0.data)
     ready = jax.tree.map(np.asarray, robots0.data), np.ones(robots, bool)
@@ -133,20 +137,22 @@ def stages(robots: int, repeats: int) -> dict[str, float]:
         body = jax.vmap(step)
         return jax.jit(lambda d: jax.lax.scan(lambda d, _: (body(d, ctrl, p)[0], None), d, None, length=CYCLES)[0])
 
+    def loop_of(step):
+        return jax.jit(lambda r, s: jax.lax.scan(lambda r, _: (step(r, s), None), r, None, length=CYCLES)[0])
+
     callback = physics.make_native(m, ffi=False)
-    for name, step in (("no-op callback", noop_step), ("physics step (callback + conversions + rollout)", callback.step),
+    for name, step in (("no-op callback", noop_step), ("physics step (pure_callback + Stepper)", callback.step),
                        ("physics step (FFI custom call)", nat.step)):
         f = scan_of(step)
-        out[name] = timed(lambda: jax.block_until_ready(f(robots0.data)), repeats)
+        out[name] = lambda f=f: jax.block_until_ready(f(robots0.data))
 
     still = nat._replace(step=lambda d, c, pp: (d, jnp.bool_(True)))
     nosa = settings._replace(max_epochs=jnp.zeros_like(settings.max_epochs))
     for name, phys, s in (("loop, no physics, no SA", still, nosa), ("loop, no SA", nat, nosa),
                           ("loop (SA as configured)", nat, settings)):
-        step = jax.vmap(dataclasses.replace(e, physics=phys).step)
-        f = jax.jit(lambda r, s: jax.lax.scan(lambda r, _: (step(r, s), None), r, None, length=CYCLES)[0])
-        out[name] = timed(lambda: jax.block_until_ready(f(robots0, s)), repeats)
-    return {k: 1e6 * v / CYCLES for k, v in out.items()}
+        f = loop_of(jax.vmap(dataclasses.replace(e, physics=phys).step))
+        out[name] = lambda f=f, s=s: jax.block_until_ready(f(robots0, s))
+    return {k: 1e6 * v / CYCLES for k, v in timed(out, repeats).items()}
 
 
 def render(results: dict[int, dict[str, float]], command: str, load: tuple) -> str:
@@ -155,8 +161,8 @@ def render(results: dict[int, dict[str, float]], command: str, load: tuple) -> s
     names = list(next(iter(results.values())))
     lines = [START, "## Native loop: one cycle, stage by stage", "",
              "µs per control cycle (the whole batch) on one XLA device (`mujoco.rollout` on "
-             f"{os.cpu_count()} threads), {CYCLES} cycles per call, median of repeats; the stages are described in "
-             "`benchmarks/native_cycle.py`.", "",
+             f"{os.cpu_count()} threads), {CYCLES} cycles per call, median of repeats, each repeat a round over "
+             "every stage; the stages are described in `benchmarks/native_cycle.py`.", "",
              "| stage | " + " | ".join(f"{r} robots: µs/cycle | µs/robot-step" for r in results) + " |",
              "|---|" + "---:|---:|" * len(results)]
     for n in names:
@@ -168,7 +174,7 @@ def render(results: dict[int, dict[str, float]], command: str, load: tuple) -> s
         lines.append(f"- {r} robots: bare rollout against the loop without SA {bare / v['loop, no SA']:.2f}x, with SA "
                      f"{bare / v['loop (SA as configured)']:.2f}x; the physics step in the loop against bare rollout: "
                      f"custom call {bare / ffi:.2f}x, pure_callback "
-                     f"{bare / v['physics step (callback + conversions + rollout)']:.2f}x; bare Batch against bare "
+                     f"{bare / v['physics step (pure_callback + Stepper)']:.2f}x; bare Batch against bare "
                      f"rollout {bare / v['Batch (mujoco.batch from Python)']:.2f}x, Stepper.step "
                      f"{bare / v['Stepper.step from Python']:.2f}x. The loop with SA "
                      f"{v['loop (SA as configured)']:,.0f} µs per cycle = controller (observer, networks, ankle rule, "
