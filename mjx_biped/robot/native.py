@@ -20,7 +20,6 @@ a checkpoint and resume bit for bit.
 
 from __future__ import annotations
 
-import collections
 import queue
 
 import mujoco
@@ -68,7 +67,7 @@ class Stepper:
                                                              mujoco.mjtState.mjSTATE_CTRL))
         self._models: dict[tuple[float, float], mujoco.MjModel] = {}
         self._lists: dict[tuple[bytes, bytes], list[mujoco.MjModel]] = {}
-        self._pools: collections.defaultdict[int, queue.SimpleQueue] = collections.defaultdict(queue.SimpleQueue)
+        self._pools: dict[int, queue.SimpleQueue] = {}  # by batch size
 
     def model(self, tilt: float, added_mass: float) -> mujoco.MjModel:
         """The model of one perturbation (``tilt`` in rad, ``added_mass`` in kg), built once."""
@@ -113,8 +112,9 @@ class Stepper:
           ctrl: ``[R, nu]`` the actuators' controls.
         """
         models, n = self.models(tilt, added_mass), len(state)
+        pools = self._pools.setdefault(n, queue.SimpleQueue())  # atomic: calls may come from two threads
         try:
-            pool = self._pools[n].get_nowait()  # [the batch, its sensordata output, the models it was last given]
+            pool = pools.get_nowait()  # [the batch, its sensordata output, the models it was last given]
         except queue.Empty:
             b = batch.Batch(self.m, n, nthread=self.threads)
             pool = [b, b.bind("sensordata"), None]  # an output bound before the first step, which fills it
@@ -131,7 +131,7 @@ class Stepper:
                 pass
             new, sensordata = rows[:, :self.nstate].copy(), sensordata.copy()
         finally:
-            self._pools[n].put(pool)
+            pools.put(pool)
         h = self.m.opt.timestep
         # A reset restarts the clock (state[:, 0] is the time), except from time 0: there the input tells.
         ok = np.isfinite(state).all(-1) & np.isfinite(new).all(-1) & (new[:, 0] == state[:, 0] + h)
