@@ -445,8 +445,8 @@ def render(results: list[dict], command: str, plan: Plan, quick: bool, load: tup
         "",
         "Physics steps per second (robots x control cycles / wall time) of the online loop "
         "(`env.make(config.controller).run`: eight 44-20-1 networks, SA while the error is above Δe, "
-        "the ankle rule, one physics step per cycle: `mjx.step`, or natively one host call per cycle into "
-        "`mujoco.rollout` for the whole batch) built from `OnlineConfig(chains=R, physics=..., tilt_deg=0, "
+        "the ankle rule, one physics step per cycle: `mjx.step`, or natively one call per cycle for the "
+        "whole batch, the FFI custom call of `physics.make_native` stepping it in C) built from `OnlineConfig(chains=R, physics=..., tilt_deg=0, "
         "added_mass=0, "
         f"delta_c={CONFIG_KW['delta_c']:g})` (clean robots on the frontal motion; every other setting the "
         "default), and the same robots and chunk as bare MJX, against native MuJoCo stepping the same model "
