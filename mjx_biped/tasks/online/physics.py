@@ -197,13 +197,13 @@ def _callback_step(stepper: native.Stepper, m: mujoco.MjModel, shape: NativeData
 def _ffi_step(stepper: native.Stepper, lib, shape: NativeData):
     """The batched step as the custom call ``native_ffi.TARGET``: the whole batch in C, no Python, no copies."""
     context = np.int64(native_ffi.context(lib, stepper))
-    flat = jax.tree.leaves(shape)
+    flat, tree = jax.tree.flatten(shape)
     call = jax.ffi.ffi_call(native_ffi.TARGET, (*flat, jax.ShapeDtypeStruct((), jnp.bool_)),
                             vmap_method="broadcast_all")
 
     def step(*args):
         *out, ok = call(*args, context=context)
-        return NativeData(*out), ok
+        return jax.tree.unflatten(tree, out), ok
 
     return step
 
