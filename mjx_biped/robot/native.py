@@ -48,7 +48,7 @@ class Stepper:
 
     Args:
       m: the nominal model (Euler, eulerdamp off; no activations).
-      threads: threads of each ``Rollout`` pool.
+      threads: threads of each ``Batch`` (the caller's included).
 
     Calls may come from several threads at once (one per XLA device): each
     takes its own ``Batch`` of its batch size from a queue, made on first need.
