@@ -64,12 +64,12 @@ def _build(out: pathlib.Path) -> None:
 def library() -> ctypes.CDLL | None:
     """The custom call's library, built on first need and registered as ``TARGET``; None where it cannot be."""
     tag = hashlib.sha256(SOURCE.read_bytes() + f"{jax.__version__} {mujoco.__version__}".encode()).hexdigest()[:16]
-    path = cache_dir() / f"native_step-{tag}.so"
     try:
+        path = cache_dir() / f"native_step-{tag}.so"  # RuntimeError: no home directory
         if not path.exists():
             _build(path)
         lib = ctypes.CDLL(str(path))
-    except (OSError, subprocess.CalledProcessError) as e:
+    except (OSError, RuntimeError, subprocess.CalledProcessError) as e:
         why = (getattr(e, "stderr", None) or str(e)).strip().splitlines()
         print(f"mjx_biped: the native step's FFI custom call could not be built ({why[-1] if why else e}); "
               "stepping through jax.pure_callback instead", file=sys.stderr)
