@@ -17,7 +17,7 @@ import sys
 
 import numpy as np
 
-from mjx_biped.cli.args import Parser, add_arguments, add_cluster_arguments, join_cluster
+from mjx_biped.cli.args import Parser, add_arguments, add_cluster_arguments, agreed_config, join_cluster
 from mjx_biped.engine import devices, distributed, sa
 from mjx_biped.runs import fields, rundir
 from mjx_biped.runs.checkpoint import CheckpointError
@@ -116,18 +116,6 @@ def summary_table(result: training.Result) -> str:
     lines.append("settings: the paper's" if not differ else f"settings differing from the paper's: {', '.join(differ)}")
     lines.append(f"run directory: {result.run_dir}")
     return "\n".join(lines)
-
-
-def agreed_config(ns: argparse.Namespace, config_of) -> tuple:
-    """``config_of(ns)`` -> ``(config, run_dir)``, the same on every process (several processes: an error
-    one process sees is every process's; a default run directory is process 0's; configs that differ are
-    a ``DistributedError``)."""
-    with distributed.agree(training.ConfigError):
-        config, run_dir = config_of(ns)
-    if ns.run_dir is None:
-        run_dir = pathlib.Path(distributed.main_text(str(run_dir)))
-    distributed.check_same(f"{config.to_json()}\n{run_dir}\n{ns.resume} {ns.overwrite}", "configs")
-    return config, run_dir
 
 
 def main(argv: list[str] | None = None) -> int:

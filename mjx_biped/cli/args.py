@@ -4,6 +4,7 @@ flags of a config class from its field declarations (``mjx_biped.runs.fields``).
 from __future__ import annotations
 
 import argparse
+import pathlib
 
 from mjx_biped.runs import fields
 
@@ -82,3 +83,17 @@ def join_cluster(ns: argparse.Namespace, prog: str) -> None:
         raise distributed.DistributedError(f"--join-timeout must be positive, got {ns.join_timeout:g}")
     distributed.initialize(distributed.cluster(ns.coordinator, ns.num_processes, ns.process_id, ns.join_timeout),
                            prog)
+
+
+def agreed_config(ns: argparse.Namespace, config_of) -> tuple:
+    """``config_of(ns)`` -> ``(config, run_dir)``, the same on every process (several processes: an error
+    one process sees is every process's; a default run directory is process 0's; configs that differ are
+    a ``DistributedError``)."""
+    from mjx_biped.engine import distributed
+
+    with distributed.agree(fields.ConfigError):
+        config, run_dir = config_of(ns)
+    if ns.run_dir is None:
+        run_dir = pathlib.Path(distributed.main_text(str(run_dir)))
+    distributed.check_same(f"{config.to_json()}\n{run_dir}\n{ns.resume} {ns.overwrite}", "configs")
+    return config, run_dir

@@ -26,7 +26,7 @@ import time
 from mjx_biped.cli.args import Parser
 
 PROG = "python -m mjx_biped.launch"
-COMMANDS = ("anneal", "sweep")  # online runs in one process (not yet on the distributed runtime)
+COMMANDS = ("anneal", "online", "sweep")
 OWN_FLAGS = ("--coordinator", "--num-processes", "--process-id")
 STOP_GRACE_S = 5.0  # how long a stopped process may take to exit before it is killed
 

@@ -2,6 +2,7 @@
 
     python -m mjx_biped.online --motion frontal --chains 8
     python -m mjx_biped.online --run-dir runs/o --resume --max-cycles 60000
+    python -m mjx_biped.launch -n 2 -- online --motion frontal --chains 4   # two processes, one global mesh
 
 A thin CLI over ``mjx_biped.tasks.online.training``; bad input prints one line and exits with code 2,
 changing nothing on disk.
@@ -13,20 +14,21 @@ import argparse
 import pathlib
 import sys
 
-from mjx_biped.cli.args import Parser, add_arguments
-from mjx_biped.engine import devices
+from mjx_biped.cli.args import Parser, add_arguments, add_cluster_arguments, agreed_config, join_cluster
+from mjx_biped.engine import devices, distributed
 from mjx_biped.runs import rundir
 from mjx_biped.runs.checkpoint import CheckpointError
 from mjx_biped.runs.rundir import ConfigError
 from mjx_biped.tasks.online.physics import resolve
 from mjx_biped.tasks.online.training import DT, OnlineConfig, format_table, load_config, run
 
+PROG = "python -m mjx_biped.online"
 TITLES = {"run": "run", "controller": "controller (Algorithms 3-5)", "sa": "annealing"}
 
 
 def parser() -> argparse.ArgumentParser:
     p = Parser(
-        prog="python -m mjx_biped.online",
+        prog=PROG,
         description="Online balance training in physics (Algorithms 3-5): eight joint networks (44 inputs) "
                     "are annealed while the robot follows a leg raise; the support ankle follows the sensor "
                     "rule; set-points move by at most delta_c per 4 ms cycle. Clean, tilted and loaded robots "
@@ -39,6 +41,7 @@ def parser() -> argparse.ArgumentParser:
     g.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its latest checkpoint")
     g.add_argument("--overwrite", action="store_true", help="replace a non-empty --run-dir")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_cluster_arguments(p)
     return p
 
 
@@ -52,13 +55,21 @@ def main(argv: list[str] | None = None) -> int:
     ns = parser().parse_args(argv)
     devices.use_cpu_cores()
     try:
-        config, run_dir = _config(ns)
-        config.validate()
-        print(f"physics: {config.resolved().physics}", flush=True)
-        result = run(config, run_dir, resume=ns.resume, overwrite=ns.overwrite, progress=not ns.no_progress)
-    except (ConfigError, CheckpointError) as err:
-        print(f"python -m mjx_biped.online: error: {err}", file=sys.stderr)
+        join_cluster(ns, PROG)  # before ``resolve`` starts JAX's backends
+        config, run_dir = agreed_config(ns, _config)
+        with distributed.agree(ConfigError):
+            config.validate()
+        distributed.check_divides(config.chains * len(config.groups()),
+                                  f"the robot count (--chains × {len(config.groups())} groups)")
+        if distributed.is_main():
+            print(f"physics: {config.resolved().physics}", flush=True)
+        result = run(config, run_dir, resume=ns.resume, overwrite=ns.overwrite,
+                     progress=not ns.no_progress and distributed.is_main())
+    except (ConfigError, CheckpointError, distributed.DistributedError) as err:
+        print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2
+    if not distributed.is_main():
+        return 0
     print(format_table(result.table))
     if result.finished:
         print("the run had finished with its summary written: nothing was run or changed")

@@ -77,12 +77,12 @@ def main(argv: list[str] | None = None) -> int:
         devices.use_cpu_cores()
         join_cluster(ns, PROG)
         main_process = distributed.is_main()
-        if sweep.task == "online" and distributed.process_count() > 1:
-            raise SweepError("online sweeps run in one process (the online loop is not on the distributed runtime "
-                             "yet): drop --num-processes")
         distributed.check_same(f"{sweep.text}\n{sweep.out}\n{ns.max_groups}", "sweeps")
-        for g in plan(sweep):
-            distributed.check_divides(g.static.chains, f"group {g.id}'s chains")
+        for g in plan(sweep):  # the batch sharded over the processes: chains (offline), robots (online)
+            if sweep.task == "online":
+                distributed.check_divides(g.slots * g.static.chains, f"group {g.id}'s robot count (settings × chains)")
+            else:
+                distributed.check_divides(g.static.chains, f"group {g.id}'s chains")
         outcome = run(sweep, progress=not ns.no_progress and main_process, max_groups=ns.max_groups,
                       log=print if main_process else lambda s: None)
     except (training.ConfigError, distributed.DistributedError) as err:

@@ -7,7 +7,8 @@ and dead band, the SA epoch cap, …: ``task.Settings`` is per robot), so their
 robots run side by side as one batch of the environment (``env.make``), in the
 one run loop (``runs.loop``), until every robot has a verdict or the group
 reaches ``max_cycles``.  Each cell's robots are those of an online run of that
-config alone with seed ``run_seed`` (``training.init_robots``).
+config alone with seed ``run_seed`` (``training.init_robots``).  With several
+processes (``engine.distributed``) a group's robots are sharded over all of them.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from typing import Callable
 
 import numpy as np
 
+from mjx_biped.engine import distributed
 from mjx_biped.robot import motion, perturbation
 from mjx_biped.runs import loop
 from mjx_biped.sweep import cache
@@ -66,7 +68,7 @@ def run_group(sweep: Sweep, group: Group, on_chunk: Callable[[int], None] = lamb
                     watchdog=loop.watchdog(static.watchdog_minutes, f"python -m mjx_biped.sweep: group {group.id}"))
     real, shape = len(group.members), (group.slots, static.chains)
     per = lambda x: np.asarray(x).reshape(*shape, *np.shape(x)[1:])[:real]
-    r = done.state
+    r = distributed.host(done.state)  # several processes: the group's robots whole on each
     finished = per(r.finished)
     cycle = np.concatenate([c for c, _ in records], 0)  # [T]
     com = np.moveaxis(np.concatenate([x for _, x in records], 0), 0, 1)  # [R, T, 2]

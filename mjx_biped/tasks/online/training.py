@@ -12,6 +12,11 @@ chunk), and at the end ``trajectory.npz``, ``buffer.npz`` (Algorithm 4's
 pairs), ``summary.csv`` (one row per robot), ``groups.csv`` (the closing
 table) and the figures.  Bad input prints one line and exits with code 2,
 changing nothing on disk.
+
+With several processes (``engine.distributed``) the robots are sharded over
+every process's devices (each process steps its own: natively its own MuJoCo
+calls); process 0 writes the run directory, the processes save and restore
+the checkpoints together.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_biped.engine import sa
+from mjx_biped.engine import distributed, sa
 from mjx_biped.engine.keys import chain_keys
 from mjx_biped.robot import model
 from mjx_biped.runs import formats, loop, resources, rundir
@@ -101,8 +106,8 @@ def chunk_rule(config: OnlineConfig) -> Callable[[int], int]:
 
 
 def decided(robots: env.Robot) -> bool:
-    """Every robot has a verdict (none is still running)."""
-    return not (np.asarray(robots.status) == task.Verdict.RUNNING).any()
+    """Every robot has a verdict (none is still running); several processes: every process calls it together."""
+    return not (distributed.host(robots.status) == task.Verdict.RUNNING).any()
 
 
 def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False, overwrite: bool = False,
@@ -142,9 +147,10 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
     records, = rd.logs
     n_targets = int(settings.motion.shape[1])
 
-    def postfix(robots: env.Robot, _) -> dict:
-        status = np.asarray(robots.status)
-        return dict(target=f"{np.median(np.asarray(robots.target)) + 1:.0f}/{n_targets}",
+    def postfix(_, records: env.Record) -> dict:
+        """From the chunk's last sample, which every process holds whole (the robots may be spread)."""
+        status = np.asarray(records.status[-1])
+        return dict(target=f"{np.median(np.asarray(records.target_index[-1])) + 1:.0f}/{n_targets}",
                     standing=f"{int(np.sum(status <= task.Verdict.COMPLETED))}/{len(status)}",
                     done=int(np.sum(status == task.Verdict.COMPLETED)))
 
@@ -160,8 +166,10 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
                         stop=decided, progress=bar,
                         watchdog=loop.watchdog(config.watchdog_minutes, "python -m mjx_biped.online"))
     seconds = time.perf_counter() - t_start
-    table = finish(rd.path, config, done.state, settings, done.step)
-    return Result(run_dir=rd.path, config=config, robots=done.state, table=table, seconds=seconds,
+    robots = distributed.host(done.state)  # several processes: the robots whole on each
+    table = (finish(rd.path, config, robots, settings, done.step) if distributed.is_main()
+             else closing_table(config, robots, done.step))
+    return Result(run_dir=rd.path, config=config, robots=robots, table=table, seconds=seconds,
                   cycles_run=done.step - cycle)
 
 
