@@ -13,18 +13,26 @@ import subprocess
 import sys
 import time
 
+import jax
+import numpy as np
 import pytest
 from test_sweep import tiny_file
 from test_training import states_equal, tree_digest
 
-from mjx_biped.cli import anneal
+from mjx_biped.cli import anneal, online
 from mjx_biped.cli import sweep as sweep_cli
 from mjx_biped.runs.checkpoint import Checkpoints
 from mjx_biped.tasks.offline import training
+from mjx_biped.tasks.online import env
+from mjx_biped.tasks.online import training as online_training
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 TIMEOUT_S = 120  # one launch: two processes, their compiles and the run
 FLAGS = ["--chains", "4", "-K", "10", "--chunk-epochs", "5", "--checkpoint-every", "5", "--no-progress"]
+# 2 robots in each of the 3 groups (3 per process), native physics, checkpoints at each 100-cycle chunk
+ONLINE = ["--motion", "frontal", "--chains", "2", "--physics", "native", "--chunk-cycles", "100",
+          "--checkpoint-every", "100", "--record-every", "25", "--no-progress"]
+ONLINE_FILES = ("summary.csv", "groups.csv", "config.json", "buffer.npz", "trajectory.npz")
 
 
 def launch(*args, command: str = "anneal", n: int = 2, timeout: float = TIMEOUT_S) -> subprocess.CompletedProcess:
@@ -97,8 +105,8 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_process(i: int, port: int, *args) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "mjx_biped.anneal", *map(str, args), "--coordinator",
+def start_process(i: int, port: int, *args, command: str = "anneal") -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", f"mjx_biped.{command}", *map(str, args), "--coordinator",
                              f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONPATH": str(ROOT)})
@@ -121,15 +129,18 @@ def finish(procs: list[subprocess.Popen], timeout: float) -> list[tuple[int, str
 @pytest.mark.timeout(TIMEOUT_S)
 def test_unreachable_coordinator_and_mismatched_configs_end_every_process(tmp_path):
     """No coordinator within --join-timeout: one line, exit 2.  Processes given different configs: one
-    line on each, exit 2, no run directory written."""
-    lone = start_process(1, free_port(), "--join-timeout", 3, "--run-dir", tmp_path / "lone")
-    port = free_port()
+    line on each, exit 2, no run directory written (anneal and online)."""
+    lone = [start_process(1, free_port(), "--join-timeout", 3, "--run-dir", tmp_path / f"lone-{c}", command=c)
+            for c in ("anneal", "online")]
+    port, online_port = free_port(), free_port()
     pair = [start_process(i, port, "--run-dir", tmp_path / "pair", *FLAGS[:-1], "--seed", i) for i in (0, 1)]
-    for code, err in finish([lone, *pair], TIMEOUT_S - 10):
+    online_pair = [start_process(i, online_port, "--run-dir", tmp_path / "online-pair", *ONLINE, "--seed", i,
+                                 command="online") for i in (0, 1)]
+    for code, err in finish([*lone, *pair, *online_pair], TIMEOUT_S - 10):
         assert code == 2, err[-2000:]
         line, = errors(err)
         assert "could not join" in line or "different configs" in line
-    assert not (tmp_path / "lone").exists() and not (tmp_path / "pair").exists()
+    assert not any(tmp_path.iterdir())
 
 
 @pytest.mark.parametrize("flags, says", [
@@ -138,15 +149,16 @@ def test_unreachable_coordinator_and_mismatched_configs_end_every_process(tmp_pa
     (["--num-processes", "2"], "go together"),
     (["--join-timeout", "0"], "--join-timeout"),
 ])
-def test_bad_cluster_flags_are_one_line(flags, says, tmp_path, capsys):
-    assert anneal.main([*flags, "--run-dir", str(tmp_path / "r"), "--no-progress"]) == 2
+@pytest.mark.parametrize("cli", [anneal, online], ids=["anneal", "online"])
+def test_bad_cluster_flags_are_one_line(cli, flags, says, tmp_path, capsys):
+    assert cli.main([*flags, "--run-dir", str(tmp_path / "r"), "--no-progress"]) == 2
     line, = errors(capsys.readouterr().err)
     assert says in line and not (tmp_path / "r").exists()
 
 
 def test_launcher_bad_input_is_one_line():
     for args in (["-n", "0", "anneal"], ["-n", "2", "anneal", "--process-id", "1"], ["-n", "2", "train"],
-                 ["-n", "2", "online"]):
+                 ["-n", "2", "retrain"]):
         done = subprocess.run([sys.executable, "-m", "mjx_biped.launch", *args], cwd=ROOT, capture_output=True,
                               text=True, timeout=60, env={**os.environ, "PYTHONPATH": str(ROOT)})
         assert done.returncode == 2 and len(done.stderr.strip().splitlines()) <= 2, done.stderr
@@ -173,3 +185,38 @@ def test_a_two_group_sweep_over_two_processes_resumes_and_equals_one_process(tmp
     assert "1 done, 1 to run" in second.stdout and done.read_bytes() == before
     for name in ("summary.csv", "REPORT.md"):
         assert (two_out / name).read_text() == (one_out / name).read_text(), name
+
+
+def online_state(run_dir: pathlib.Path, cycle: int):
+    """The robots of an online run's checkpoint at ``cycle``, every leaf as NumPy (keys as their data)."""
+    cfg = online_training.load_config(run_dir)
+    robots, at = online_training.restore(run_dir, cfg, env.make(cfg.controller), cfg.settings(), cycle)
+    assert at == cycle
+    return [np.asarray(x) for x in jax.tree.leaves(robots._replace(chain=robots.chain._replace(
+        key=jax.random.key_data(robots.chain.key))))]
+
+
+@pytest.mark.timeout(3 * TIMEOUT_S)
+def test_online_over_two_processes_stopped_and_resumed_equals_one_process(tmp_path, capsys):
+    """2 processes × 1 device (native physics: each process steps its own robots), stopped at 100 cycles and
+    resumed to 200 by 2 processes: summary, closing table, buffer, trajectory and final robots bit for bit
+    those of 1 process × 2 devices uninterrupted; resuming it with 1 process is refused, nothing changed."""
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert online.main([*ONLINE, "--max-cycles", "200", "--run-dir", str(one)]) == 0
+    first = launch(*ONLINE, "--max-cycles", 100, "--run-dir", two, command="online")
+    assert first.returncode == 0, first.stderr[-2000:]
+    assert "100 cycles" in first.stdout and (two / "processes.json").is_file()
+
+    before = tree_digest(two)
+    capsys.readouterr()
+    assert online.main(["--resume", "--run-dir", str(two), "--max-cycles", "200", "--no-progress"]) == 2
+    line, = errors(capsys.readouterr().err)
+    assert "made by 2 processes" in line and tree_digest(two) == before
+
+    resumed = launch("--resume", "--run-dir", two, "--max-cycles", 200, "--no-progress", command="online")
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert f"run directory {two}" in resumed.stdout  # process 0's closing lines
+    for name in ONLINE_FILES:
+        assert (two / name).read_bytes() == (one / name).read_bytes(), name
+    for a, b in zip(online_state(two, 200), online_state(one, 200)):
+        np.testing.assert_array_equal(a, b)

@@ -1,6 +1,7 @@
 """Starts N local processes of one run on JAX's distributed runtime (``engine.distributed``).
 
     python -m mjx_biped.launch -n 2 -- anneal --chains 64 --run-dir runs/a
+    python -m mjx_biped.launch -n 2 -- online --motion frontal --chains 4 --run-dir runs/o
     python -m mjx_biped.launch -n 2 -- sweep sweeps/schedules.toml
 
 Each process runs ``python -m mjx_biped.<command> ...`` with ``--coordinator
@@ -32,9 +33,9 @@ STOP_GRACE_S = 5.0  # how long a stopped process may take to exit before it is k
 
 
 def parser() -> argparse.ArgumentParser:
-    p = Parser(prog=PROG, description="Run one anneal or sweep command as N local processes that form "
-                                      "one JAX cluster (gloo on CPU): chains are sharded over every process's "
-                                      "devices, process 0 writes the run directory.",
+    p = Parser(prog=PROG, description="Run one anneal, online or sweep command as N local processes that form "
+                                      "one JAX cluster (gloo on CPU): chains (robots) are sharded over every "
+                                      "process's devices, process 0 writes the run directory.",
                epilog="Example: python -m mjx_biped.launch -n 2 -- anneal --chains 64. Bad input prints one line "
                       "and exits with code 2.")
     p.add_argument("-n", "--processes", type=int, default=2, help="processes to start (default 2)")
