@@ -118,6 +118,7 @@ def summary_table(result: training.Result) -> str:
     return "\n".join(lines)
 
 
+@distributed.fail_fast
 def main(argv: list[str] | None = None) -> int:
     ns = parser().parse_args(argv)
     devices.use_cpu_cores()

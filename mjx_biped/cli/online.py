@@ -51,6 +51,7 @@ def _config(ns: argparse.Namespace) -> tuple[OnlineConfig, pathlib.Path]:
     return rundir.config_from_args(ns, OnlineConfig, load_config, "online")
 
 
+@distributed.fail_fast
 def main(argv: list[str] | None = None) -> int:
     ns = parser().parse_args(argv)
     devices.use_cpu_cores()

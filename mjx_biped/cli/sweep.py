@@ -61,6 +61,7 @@ def plan_text(sweep: Sweep) -> str:
     return "\n".join(lines)
 
 
+@distributed.fail_fast
 def main(argv: list[str] | None = None) -> int:
     ns = parser().parse_args(argv)
     try:

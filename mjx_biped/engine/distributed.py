@@ -19,9 +19,11 @@ import contextlib
 import hashlib
 import os
 import re
+import functools
 import sys
 import threading
-from typing import Any, Iterator, NamedTuple
+import traceback
+from typing import Any, Callable, Iterator, NamedTuple
 
 import numpy as np
 
@@ -106,6 +108,24 @@ def initialize(c: Cluster, prog: str) -> None:
         jax.devices()  # the backends come up here, their peers connect
     finally:
         timer.cancel()
+
+
+def fail_fast(main: Callable[..., int]) -> Callable[..., int]:
+    """``main`` that, as one of several processes, ends this process at once on an exception it lets escape
+    (its traceback on stderr, exit code 1): the others stop waiting in a collective when the launcher (or JAX's
+    heartbeat) sees it gone, where a normal exit would wait in JAX's shutdown barrier for them forever."""
+    @functools.wraps(main)
+    def wrapped(*args, **kwargs) -> int:
+        try:
+            return main(*args, **kwargs)
+        except Exception:
+            if process_count() == 1:
+                raise
+            traceback.print_exc()
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(1)
+    return wrapped
 
 
 def process_count() -> int:

@@ -86,7 +86,8 @@ def _keep_finite(new, old, finite: jax.Array):
 
 def make_mjx(m: mujoco.MjModel) -> Physics:
     """MJX (``impl="jax"``) on the model with each robot's overrides."""
-    mx, overrides = mjx.put_model(m, impl="jax"), Overrides.of(m)
+    # On this process's device: MJX's default, jax.devices()[0], is process 0's in a cluster (engine.distributed).
+    mx, overrides = mjx.put_model(m, device=jax.local_devices()[0], impl="jax"), Overrides.of(m)
 
     def init(p: Perturbation) -> mjx.Data:
         mxr = overrides.apply(mx, p)
