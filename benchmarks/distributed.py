@@ -1,21 +1,29 @@
-"""Offline SA throughput on one CPU: 2 processes × 1 device against 1 process × 2 devices and 1 × 1.
+"""Throughput on one CPU: 2 processes × 1 device against 1 process × 2 devices and 1 × 1.
 
-The set-ups, each in fresh processes, on the default offline task (paper
-settings: 840 parameters, 50 postures, K = 100, one weight per proposal),
-through the library's runner (``training.make_engine`` / ``runner.run``), at 64
-and 256 chains:
+The set-ups, each in fresh processes:
 
 - ``1x1``: one process, JAX's default CPU device (one device, multi-threaded);
 - ``1x2``: one process, ``devices.use_cpu_cores()`` (one single-threaded device per core: the CLI's set-up);
 - ``2x1``: two processes (``engine.distributed``, gloo), each pinned to one core with one device, as
-  ``python -m mjx_biped.launch -n 2`` starts them; the chains sharded over the global mesh, each call's
-  telemetry all-gathered (as a run does per chunk);
+  ``python -m mjx_biped.launch -n 2`` starts them; the batch sharded over the global mesh;
 - ``2x1u``: the same, unpinned (each process one single-threaded device, the OS places them).
 
-A worker compiles, runs one call, then times ``repeats`` repeats of about
-``repeat_s`` seconds (compile excluded).  The set-ups take turns, round after
-round, so load drifts hit all of them; a figure is the median over every
-repeat of every round, and a ratio is of two such medians.
+Offline (64 and 256 chains): the default offline task (paper settings: 840
+parameters, 50 postures, K = 100, one weight per proposal) through the library's
+runner, one call = one chunk of a run (``RunConfig().chunk_epochs`` epochs through
+``training.chunk_runner``: the chunk, then its telemetry on the host, as a run
+does it, in every set-up; with several processes that is the chunk's one
+all-gather).  A worker compiles, runs one call, then times ``repeats`` repeats of
+about ``repeat_s`` seconds (compile excluded).  Online (``ONLINE_ROBOTS`` robots of
+the default online run, native physics): one call = ``ONLINE_CYCLES`` control cycles
+(``online.run``: the chunk and its records on the host), the same calls in every
+set-up (the robots' work changes as they learn, so set-ups run the same cycles).
+
+The set-ups take turns, round after round, so load drifts hit all of them; a
+figure is the median over every repeat of every round (± half its min–max range),
+a ratio is of two such medians, and the paired ratio is the median over rounds of
+the ratio within each round.  Each worker also reports the time per call spent in
+``distributed.host`` (what crosses processes: the all-gather of the chunk's outputs).
 
     python benchmarks/distributed.py                       # print the table
     python benchmarks/distributed.py --write BENCHMARKS.md # also replace its section there
@@ -28,7 +36,6 @@ import argparse
 import contextlib
 import datetime
 import json
-import math
 import os
 import shlex
 import statistics
@@ -41,8 +48,11 @@ from common import code_version, cpu_model, publish, spread
 
 CHAINS = (64, 256)
 SETUPS = ("1x1", "1x2", "2x1", "2x1u")
+ONLINE_SETUPS = ("1x2", "2x1")
+ONLINE = "online"  # the --worker value of the online loop
+ONLINE_ROBOTS = 8  # per group: 3 groups, 24 robots (the online CLI's default batch)
+ONLINE_CYCLES = 200  # one call
 K = 100
-PROPOSALS_PER_CALL = 20_000  # sizes E, the epochs per ``runner.run`` call (a chunk)
 START, END = "<!-- distributed-bench:start -->", "<!-- distributed-bench:end -->"
 ONE_DEVICE = "--xla_force_host_platform_device_count=1"
 TIMEOUT_S = 600  # one worker launch
@@ -52,8 +62,40 @@ def log(msg: str) -> None:
     print(f"[{datetime.datetime.now():%H:%M:%S}] {msg}", file=sys.stderr, flush=True)
 
 
+def _offline(chains: int):
+    """``(call, state, work per call)`` of the offline engine at ``chains``: one chunk of a run."""
+    from mjx_biped.tasks.offline import training
+
+    cfg = training.RunConfig(chains=chains, k=K)
+    runner, _ = training.make_engine(cfg)
+    settings = cfg.settings()
+    chunk = training.chunk_runner(runner, settings)
+    return (lambda s: chunk(s, cfg.chunk_epochs)[0]), training.init_state(cfg, runner, settings), \
+        cfg.chunk_epochs * K * chains
+
+
+def _online():
+    """``(call, robots, robot-steps per call)`` of the online loop: ``ONLINE_CYCLES`` cycles, records on the host."""
+    import jax
+    import numpy as np
+
+    from mjx_biped.tasks.online import env, training
+    from mjx_biped.tasks.online.config import OnlineConfig
+
+    cfg = OnlineConfig(chains=ONLINE_ROBOTS, physics="native").resolved()
+    online, settings = env.make(cfg.controller), cfg.settings()
+
+    def call(robots):
+        robots, records = online.run(robots, settings, ONLINE_CYCLES)
+        jax.tree.map(np.asarray, records)
+        return robots
+    n = ONLINE_ROBOTS * len(cfg.groups())
+    return call, training.init_robots(cfg, online, settings), n * ONLINE_CYCLES
+
+
 def worker(ns: argparse.Namespace) -> None:
-    """Times the engine at ``ns.worker`` chains in this process (one of several, with the cluster flags)."""
+    """Times the offline engine at ``ns.worker`` chains (or the online loop) in this process (one of several,
+    with the cluster flags)."""
     from mjx_biped.cli.args import join_cluster
     from mjx_biped.engine import devices, distributed
 
@@ -62,33 +104,37 @@ def worker(ns: argparse.Namespace) -> None:
     join_cluster(ns, "benchmarks/distributed.py")
     import jax
 
-    from mjx_biped.tasks.offline import training
+    gather_s = []
+    host = distributed.host
 
-    chains = ns.worker
-    cfg = training.RunConfig(chains=chains, k=K)
-    runner, _ = training.make_engine(cfg)
-    settings = cfg.settings()
-    state = training.init_state(cfg, runner, settings)
-    n_epochs = max(1, math.ceil(PROPOSALS_PER_CALL / (K * chains)))
-    run = lambda s: runner.run(s, settings, n_epochs=n_epochs)[0]
+    def timed_host(tree):  # the runner looks ``distributed.host`` up at each call
+        jax.block_until_ready(tree)  # the chunk's compute, which ``host`` would wait for, is not counted
+        t = time.perf_counter()
+        out = host(tree)
+        gather_s.append(time.perf_counter() - t)
+        return out
+    distributed.host = timed_host
+    online = ns.worker == ONLINE
+    call, state, work = _online() if online else _offline(int(ns.worker))
     t = time.perf_counter()
-    state = jax.block_until_ready(run(state))
+    state = jax.block_until_ready(call(state))
     first_s = time.perf_counter() - t
     t = time.perf_counter()
-    state = jax.block_until_ready(run(state))
-    calls = max(1, round(ns.repeat_s / (time.perf_counter() - t)))
+    state = jax.block_until_ready(call(state))
+    calls = 1 if online else max(1, round(ns.repeat_s / (time.perf_counter() - t)))
     calls = int(distributed.main_text(str(calls)))  # every process runs as many calls as process 0
-    rates = []
+    rates, gather_s[:] = [], []
     for _ in range(ns.repeats):
         t = time.perf_counter()
         for _ in range(calls):
-            state = run(state)
+            state = call(state)
         jax.block_until_ready(state)
-        rates.append(calls * n_epochs * K * chains / (time.perf_counter() - t))
+        rates.append(calls * work / (time.perf_counter() - t))
     if distributed.is_main():
         with open(ns.out, "w") as f:
-            json.dump(dict(setup=ns.setup, chains=chains, devices=jax.device_count(), processes=jax.process_count(),
-                           epochs_per_call=n_epochs, calls=calls, first_call_s=first_s, rates=rates), f)
+            json.dump(dict(setup=ns.setup, devices=jax.device_count(), processes=jax.process_count(), calls=calls,
+                           first_call_s=first_s, rates=rates,
+                           gather_ms=1e3 * sum(gather_s) / (calls * ns.repeats)), f)
 
 
 @contextlib.contextmanager
@@ -104,14 +150,15 @@ def _environment(env: dict | None):
         os.environ.update(saved)
 
 
-def run_setup(setup: str, chains: int, repeats: int, repeat_s: float) -> dict:
-    """One worker launch of ``setup``: its processes, their result from process 0."""
+def run_setup(setup: str, workload: str, repeats: int, repeat_s: float) -> dict:
+    """One worker launch of ``setup`` on ``workload`` (a chain count, or ``online``): its processes, their
+    result from process 0."""
     from mjx_biped.cli import launch
     from mjx_biped.engine import devices
 
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "result.json")
-        base = [sys.executable, os.path.abspath(__file__), "--worker", str(chains), "--setup", setup, "--out", out,
+        base = [sys.executable, os.path.abspath(__file__), "--worker", workload, "--setup", setup, "--out", out,
                 "--repeats", str(repeats), "--repeat-s", str(repeat_s)]
         flags = {"1x1": ONE_DEVICE, "2x1u": f"{ONE_DEVICE} {devices.THREAD_FLAG}=false"}.get(setup)
         env = {**os.environ, "XLA_FLAGS": flags} if flags else None
@@ -125,49 +172,89 @@ def run_setup(setup: str, chains: int, repeats: int, repeat_s: float) -> dict:
         else:
             code = subprocess.run(base, env=env, timeout=TIMEOUT_S).returncode
         if code:
-            raise RuntimeError(f"the {setup} worker at {chains} chains failed with exit code {code}")
+            raise RuntimeError(f"the {setup} worker on {workload} failed with exit code {code}")
         with open(out) as f:
             return json.load(f)
 
 
-def measure(chains: tuple[int, ...], rounds: int, repeats: int, repeat_s: float) -> dict:
-    """``{(setup, chains): [rates of every repeat of every round]}``, set-ups taking turns."""
-    rates: dict[tuple[str, int], list[float]] = {}
+def setups_of(workload: str) -> tuple[str, ...]:
+    return ONLINE_SETUPS if workload == ONLINE else SETUPS
+
+
+def measure(workloads: tuple[str, ...], rounds: int, repeats: int, repeat_s: float) -> dict:
+    """``{(setup, workload): [the result of each round]}``, set-ups taking turns within each round."""
+    results: dict[tuple[str, str], list[dict]] = {}
     for r in range(rounds):
-        for c in chains:
-            for setup in SETUPS:
-                res = run_setup(setup, c, repeats, repeat_s)
-                rates.setdefault((setup, c), []).extend(res["rates"])
-                log(f"round {r + 1}/{rounds}: {setup} at {c} chains ({res['devices']} devices): "
-                    f"{statistics.median(res['rates']):,.0f} proposals/s (first call {res['first_call_s']:.1f} s)")
-    return rates
+        for w in workloads:
+            for setup in setups_of(w):
+                res = run_setup(setup, w, repeats, repeat_s)
+                results.setdefault((setup, w), []).append(res)
+                log(f"round {r + 1}/{rounds}: {setup} on {w} ({res['devices']} devices): "
+                    f"{statistics.median(res['rates']):,.0f}/s, {res['gather_ms']:.2f} ms per call in "
+                    f"distributed.host (first call {res['first_call_s']:.1f} s); load {os.getloadavg()[0]:.2f}")
+    return results
 
 
-def render(rates: dict, chains: tuple[int, ...], command: str, load: tuple[float, ...], args) -> str:
-    med = {k: statistics.median(v) for k, v in rates.items()}
-    lines = [START, "## Several processes on one CPU (offline engine)", "",
+def _figures(results: dict, workload: str):
+    """Per set-up: every repeat's rate, and the median rate of each round."""
+    every = {s: [x for res in results[(s, workload)] for x in res["rates"]] for s in setups_of(workload)}
+    rounds = {s: [statistics.median(res["rates"]) for res in results[(s, workload)]] for s in setups_of(workload)}
+    return every, rounds
+
+
+def _paired(rounds: dict, a: str, b: str) -> str:
+    """The median over rounds of a / b within each round, with its range."""
+    r = [x / y for x, y in zip(rounds[a], rounds[b])]
+    return f"{statistics.median(r):.2f}× ({min(r):.2f}–{max(r):.2f})"
+
+
+def _row(results: dict, workload: str, ratios: tuple[tuple[str, str], ...]) -> tuple[str, float]:
+    every, rounds = _figures(results, workload)
+    med = {s: statistics.median(v) for s, v in every.items()}
+    gather = statistics.median(res["gather_ms"] for res in results[("2x1", workload)])
+    row = (" | ".join(f"{med[s]:,.0f} ({spread(every[s])})" for s in setups_of(workload))
+           + " | " + " | ".join(f"{med[a] / med[b]:.2f}×" for a, b in ratios)
+           + f" | {_paired(rounds, '2x1', '1x2')} | {gather:.1f} |")
+    return row, med["2x1"] / med["1x2"]
+
+
+def render(results: dict, workloads: tuple[str, ...], command: str, load: tuple[float, ...], args) -> str:
+    from mjx_biped.tasks.offline.config import RunConfig
+
+    chains = [w for w in workloads if w != ONLINE]
+    ratios = (("2x1", "1x2"), ("2x1u", "1x2"), ("2x1", "1x1"), ("1x2", "1x1"))
+    lines = [START, "## Several processes on one CPU (offline engine, online loop)", "",
              f"- command: `{command}`",
              f"- machine: {cpu_model()}, {os.cpu_count()} cores; load average before / after: "
              f"{load[0]:.2f} / {load[1]:.2f} (1 min)",
              f"- code: {code_version()}; measured {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC",
              f"- method: {args.rounds} rounds, each running every set-up in fresh processes in turn; per launch "
-             f"{args.repeats} timed repeats of ~{args.repeat_s:g} s after one warm-up call (compile excluded); "
-             f"medians over every repeat; {PROPOSALS_PER_CALL:,} proposals per call (one chunk), paper "
-             "settings (840 parameters, 50 postures, K = 100)",
+             f"{args.repeats} timed repeats after one warm-up call (compile excluded); figures are medians over "
+             "every repeat (± half the min–max range); the paired ratio is the median over rounds of the ratio "
+             "within a round (its range in brackets); `host ms` is 2x1's time per call in `distributed.host` "
+             "(the all-gather of the call's outputs: all that crosses processes)",
+             f"- offline: one call = one chunk of a run ({RunConfig().chunk_epochs} epochs, its telemetry copied to "
+             f"the host), repeats of ~{args.repeat_s:g} s; paper settings (840 parameters, 50 postures, K = {K})",
+             f"- online: the default online batch ({ONLINE_ROBOTS} robots × 3 groups, native physics), one call = "
+             f"{ONLINE_CYCLES} cycles (records copied to the host), every set-up running the same cycles",
              "- set-ups: 1x1 = one process, JAX's default CPU device; 1x2 = one process, `devices.use_cpu_cores()` "
              "(2 single-threaded devices); 2x1 = 2 processes of one single-threaded device each, pinned to a core, "
-             "one global mesh over gloo (`python -m mjx_biped.launch -n 2`); 2x1u = the same, unpinned", "",
-             "| chains | " + " | ".join(f"{s} proposals/s" for s in SETUPS)
-             + " | 2x1 / 1x2 | 2x1u / 1x2 | 2x1 / 1x1 | 1x2 / 1x1 |",
-             "|---:" * (len(SETUPS) + 5) + "|"]
-    for c in chains:
-        m = {s: med[(s, c)] for s in SETUPS}
-        lines.append(f"| {c} | " + " | ".join(f"{m[s]:,.0f} ({spread(rates[(s, c)])})" for s in SETUPS)
-                     + f" | {m['2x1'] / m['1x2']:.2f}× | {m['2x1u'] / m['1x2']:.2f}× | {m['2x1'] / m['1x1']:.2f}× "
-                       f"| {m['1x2'] / m['1x1']:.2f}× |")
-    if 64 in chains:
-        r = med[("2x1", 64)] / med[("1x2", 64)]
-        lines += ["", f"Target (offline, 64 chains, 2x1 ≥ 0.9× 1x2): {r:.2f}× — {'met' if r >= 0.9 else 'NOT met'}."]
+             "one global mesh over gloo (`python -m mjx_biped.launch -n 2`); 2x1u = the same, unpinned", ""]
+    if chains:
+        lines += ["| chains | " + " | ".join(f"{s} proposals/s" for s in SETUPS)
+                  + " | " + " | ".join(f"{a} / {b}" for a, b in ratios) + " | 2x1 / 1x2 paired | host ms |",
+                  "|---:" * (len(SETUPS) + len(ratios) + 3) + "|"]
+        for c in chains:
+            row, r = _row(results, c, ratios)
+            lines.append(f"| {c} | {row}")
+            if c == "64":
+                target = r
+        lines.append("")
+    if ONLINE in workloads:
+        lines += ["| online robots | 1x2 robot-steps/s | 2x1 robot-steps/s | 2x1 / 1x2 | 2x1 / 1x2 paired | host ms |",
+                  "|---:" * 6 + "|", f"| {3 * ONLINE_ROBOTS} | {_row(results, ONLINE, (('2x1', '1x2'),))[0]}", ""]
+    if "64" in chains:
+        lines += [f"Target (offline, 64 chains, 2x1 ≥ 0.9× 1x2): {target:.2f}× — {'met' if target >= 0.9 else 'NOT met'}."]
     lines.append(END)
     return "\n".join(lines)
 
@@ -178,10 +265,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--write", metavar="FILE", help=f"replace the section between {START} and {END} in FILE")
     p.add_argument("--quick", action="store_true", help="64 chains, one round, short repeats")
-    p.add_argument("--rounds", type=int, default=2)
+    p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--repeat-s", type=float, default=2.0)
-    p.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--no-online", action="store_true", help="leave out the online loop's row")
+    p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     p.add_argument("--setup", choices=SETUPS, default="1x2", help=argparse.SUPPRESS)
     p.add_argument("--out", default=None, help=argparse.SUPPRESS)
     add_cluster_arguments(p)
@@ -196,11 +284,11 @@ def main(argv: list[str] | None = None) -> int:
     t = time.perf_counter()
     if args.quick:
         args.rounds, args.repeats, args.repeat_s = 1, 2, 1.0
-    chains = CHAINS[:1] if args.quick else CHAINS
+    workloads = tuple(map(str, CHAINS[:1] if args.quick else CHAINS)) + (() if args.no_online else (ONLINE,))
     load0 = os.getloadavg()[0]
-    rates = measure(chains, args.rounds, args.repeats, args.repeat_s)
+    results = measure(workloads, args.rounds, args.repeats, args.repeat_s)
     command = "python benchmarks/distributed.py " + " ".join(map(shlex.quote, argv or sys.argv[1:]))
-    section = render(rates, chains, command.strip(), (load0, os.getloadavg()[0]), args)
+    section = render(results, workloads, command.strip(), (load0, os.getloadavg()[0]), args)
     return publish(section, args.write, START, END, log, t)
 
 
