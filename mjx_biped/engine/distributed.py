@@ -218,40 +218,23 @@ def _is_key(x) -> bool:
     return jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
-@functools.cache
-def _replicating(shardings: tuple) -> Callable:
-    """One compiled program that makes every array of a list whole on every process (its ``shardings``
-    with the batch axis dropped): one dispatch, the all-gathers in one program, no tracing per call."""
-    import jax
-
-    return jax.jit(lambda xs: xs, out_shardings=[s.update(spec=jax.sharding.PartitionSpec()) for s in shardings])
-
-
-def _gathered(arrays: list) -> list[np.ndarray]:
-    """Arrays spread over the processes, whole on this one (every process must call this together)."""
-    import jax
-    from jax.experimental import multihost_utils
-
-    if not all(isinstance(x.sharding, jax.sharding.NamedSharding) for x in arrays):
-        return multihost_utils.process_allgather(arrays, tiled=True)
-    whole = _replicating(tuple(x.sharding for x in arrays))(arrays)
-    return [np.asarray(x.addressable_data(0)) for x in whole]
-
-
 def host(tree: Any) -> Any:
     """Every leaf of ``tree`` whole on this process: NumPy arrays, typed keys as local key arrays.
 
-    Leaves spread over several processes are all-gathered, all in one program
-    (every process must call this together); local ones are copied.
+    Leaves spread over several processes are all-gathered (every process must
+    call this together; one all-gather of each, ~1.2 ms each over gloo here:
+    one program for all of them measured slower); local ones are copied.
     """
     import jax
+    from jax.experimental import multihost_utils
 
     leaves, treedef = jax.tree.flatten(tree)
     keys = [isinstance(x, jax.Array) and _is_key(x) for x in leaves]
     data = [jax.random.key_data(x) if key else x for x, key in zip(leaves, keys)]
     spread = [i for i, x in enumerate(data) if isinstance(x, jax.Array)
               and not (x.is_fully_addressable or x.is_fully_replicated)]
-    for i, x in zip(spread, _gathered([data[i] for i in spread]) if spread else []):
+    gathered = multihost_utils.process_allgather([data[i] for i in spread], tiled=True) if spread else []
+    for i, x in zip(spread, gathered):
         data[i] = x
     out = [np.asarray(x) if isinstance(x, jax.Array | np.ndarray) else x for x in data]
     out = [jax.random.wrap_key_data(x, impl=jax.random.key_impl(leaf)) if key else x
@@ -260,16 +243,19 @@ def host(tree: Any) -> Any:
 
 
 def place(tree: Any, sharding) -> Any:
-    """``jax.device_put`` of every leaf onto a ``sharding`` that may span processes (typed keys too).
+    """``jax.device_put`` of every leaf onto a ``sharding`` that may span processes (typed keys too), in one
+    call; leaves already there (a chunk's state) are left as they are.
 
     Every process must hold the whole of each leaf (every process computes the
     run's initial state from the same seed), or the leaf is already global.
     """
     import jax
 
-    def one(x):
-        if isinstance(x, jax.Array) and _is_key(x):
-            return jax.random.wrap_key_data(one(jax.random.key_data(x)), impl=jax.random.key_impl(x))
-        return jax.device_put(x, sharding)
-
-    return jax.tree.map(one, tree)
+    leaves, treedef = jax.tree.flatten(tree)
+    moved = [i for i, x in enumerate(leaves) if not (isinstance(x, jax.Array) and x.sharding == sharding)]
+    keys = {i for i in moved if isinstance(leaves[i], jax.Array) and _is_key(leaves[i])}
+    data = [jax.random.key_data(leaves[i]) if i in keys else leaves[i] for i in moved]
+    out = list(leaves)
+    for i, x in zip(moved, jax.device_put(data, [sharding] * len(data)) if data else []):
+        out[i] = jax.random.wrap_key_data(x, impl=jax.random.key_impl(leaves[i])) if i in keys else x
+    return jax.tree.unflatten(treedef, out)

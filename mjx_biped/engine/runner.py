@@ -120,11 +120,17 @@ def make_batch(block_fn: BlockFn, axis: int = 0, inputs_axis: int | None = None,
         return jax.jit(jax.shard_map(functools.partial(run_local, n=n), mesh=mesh_for(n_devices), check_vma=check_vma,
                                      in_specs=(spec(axis), spec(inputs_axis)), out_specs=(spec(axis), spec(out_axis))))
 
+    placed = {}  # the last inputs placed, by mesh: (inputs, placed inputs)
+
     def place(state, inputs):
         mesh = mesh_for(device_count_for(_size(state, axis), devices))
         put = distributed.place if several else jax.device_put
-        return (put(state, jax.sharding.NamedSharding(mesh, spec(axis))),
-                put(inputs, jax.sharding.NamedSharding(mesh, spec(inputs_axis))))
+        # The same inputs chunk after chunk (a run's settings) are placed once: onto a mesh over several
+        # processes a placement costs ~1.5 ms a leaf (BENCHMARKS.md, "Several processes").
+        last = placed.get(mesh)
+        if last is None or last[0] is not inputs:
+            placed[mesh] = last = (inputs, put(inputs, jax.sharding.NamedSharding(mesh, spec(inputs_axis))))
+        return put(state, jax.sharding.NamedSharding(mesh, spec(axis))), last[1]
 
     def run(state, inputs, n: int):
         # Placing the inputs as the program expects them keeps one compilation per shape.
