@@ -23,7 +23,8 @@ The set-ups take turns, round after round, so load drifts hit all of them; a
 figure is the median over every repeat of every round (± half its min–max range),
 a ratio is of two such medians, and the paired ratio is the median over rounds of
 the ratio within each round.  Each worker also reports the time per call spent in
-``distributed.host`` (what crosses processes: the all-gather of the chunk's outputs).
+``distributed.host`` once its own compute is done (the wait for the slower process,
+then what crosses processes: the all-gather of the chunk's outputs).
 
     python benchmarks/distributed.py                       # print the table
     python benchmarks/distributed.py --write BENCHMARKS.md # also replace its section there
@@ -231,8 +232,9 @@ def render(results: dict, workloads: tuple[str, ...], command: str, load: tuple[
              f"- method: {args.rounds} rounds, each running every set-up in fresh processes in turn; per launch "
              f"{args.repeats} timed repeats after one warm-up call (compile excluded); figures are medians over "
              "every repeat (± half the min–max range); the paired ratio is the median over rounds of the ratio "
-             "within a round (its range in brackets); `host ms` is 2x1's time per call in `distributed.host` "
-             "(the all-gather of the call's outputs: all that crosses processes)",
+             "within a round (its range in brackets); `host ms` is 2x1's time per call in `distributed.host` after "
+             "the process's own compute has finished: the wait for the slower process, then the all-gather of the "
+             "call's outputs (all that crosses processes)",
              f"- offline: one call = one chunk of a run ({RunConfig().chunk_epochs} epochs, its telemetry copied to "
              f"the host), repeats of ~{args.repeat_s:g} s; paper settings (840 parameters, 50 postures, K = {K})",
              f"- online: the default online batch ({ONLINE_ROBOTS} robots × 3 groups, native physics), one call = "
