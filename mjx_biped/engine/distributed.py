@@ -16,12 +16,14 @@ before the run (``agree``) end every process with one line and exit code 2.
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import os
 import re
 import sys
 import threading
-from typing import Any, Iterator, NamedTuple
+import traceback
+from typing import Any, Callable, Iterator, NamedTuple
 
 import numpy as np
 
@@ -106,6 +108,24 @@ def initialize(c: Cluster, prog: str) -> None:
         jax.devices()  # the backends come up here, their peers connect
     finally:
         timer.cancel()
+
+
+def fail_fast(main: Callable[..., int]) -> Callable[..., int]:
+    """``main`` that, as one of several processes, ends this process at once on an exception it lets escape
+    (its traceback on stderr, exit code 1): the others stop waiting in a collective when the launcher (or JAX's
+    heartbeat) sees it gone, where a normal exit would wait in JAX's shutdown barrier for them forever."""
+    @functools.wraps(main)
+    def wrapped(*args, **kwargs) -> int:
+        try:
+            return main(*args, **kwargs)
+        except Exception:
+            if process_count() == 1:
+                raise
+            traceback.print_exc()
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(1)
+    return wrapped
 
 
 def process_count() -> int:
@@ -202,7 +222,8 @@ def host(tree: Any) -> Any:
     """Every leaf of ``tree`` whole on this process: NumPy arrays, typed keys as local key arrays.
 
     Leaves spread over several processes are all-gathered (every process must
-    call this together); local ones are copied.
+    call this together; one all-gather of each, ~1.2 ms each over gloo here:
+    one program for all of them measured slower); local ones are copied.
     """
     import jax
     from jax.experimental import multihost_utils
@@ -213,7 +234,7 @@ def host(tree: Any) -> Any:
     spread = [i for i, x in enumerate(data) if isinstance(x, jax.Array)
               and not (x.is_fully_addressable or x.is_fully_replicated)]
     gathered = multihost_utils.process_allgather([data[i] for i in spread], tiled=True) if spread else []
-    for i, x in zip(spread, gathered):  # one all-gather for every spread leaf
+    for i, x in zip(spread, gathered):
         data[i] = x
     out = [np.asarray(x) if isinstance(x, jax.Array | np.ndarray) else x for x in data]
     out = [jax.random.wrap_key_data(x, impl=jax.random.key_impl(leaf)) if key else x
@@ -222,16 +243,19 @@ def host(tree: Any) -> Any:
 
 
 def place(tree: Any, sharding) -> Any:
-    """``jax.device_put`` of every leaf onto a ``sharding`` that may span processes (typed keys too).
+    """``jax.device_put`` of every leaf onto a ``sharding`` that may span processes (typed keys too), in one
+    call; leaves already there (a chunk's state) are left as they are.
 
     Every process must hold the whole of each leaf (every process computes the
     run's initial state from the same seed), or the leaf is already global.
     """
     import jax
 
-    def one(x):
-        if isinstance(x, jax.Array) and _is_key(x):
-            return jax.random.wrap_key_data(one(jax.random.key_data(x)), impl=jax.random.key_impl(x))
-        return jax.device_put(x, sharding)
-
-    return jax.tree.map(one, tree)
+    leaves, treedef = jax.tree.flatten(tree)
+    moved = [i for i, x in enumerate(leaves) if not (isinstance(x, jax.Array) and x.sharding == sharding)]
+    keys = {i for i in moved if isinstance(leaves[i], jax.Array) and _is_key(leaves[i])}
+    data = [jax.random.key_data(leaves[i]) if i in keys else leaves[i] for i in moved]
+    out = list(leaves)
+    for i, x in zip(moved, jax.device_put(data, [sharding] * len(data)) if data else []):
+        out[i] = jax.random.wrap_key_data(x, impl=jax.random.key_impl(leaves[i])) if i in keys else x
+    return jax.tree.unflatten(treedef, out)
