@@ -297,3 +297,34 @@ def test_incremental_energy_is_the_full_one_to_the_bit(mj_model):
     for a, b in zip(*states):
         np.testing.assert_array_equal(a, b)
     assert int(states[0].accepted.min()) > 0  # the chains moved
+
+
+def test_only_pending_robots_anneal_and_the_batch_is_the_vmapped_one_to_the_bit(loop, mj_model):
+    """``Env.batch_step`` runs Algorithm 3 for the pending robots only (``env.learn_pending``; groups of 1, the
+    default, and of 4, padded): every robot's state is ``vmap(Env.step)``'s to the bit.
+
+    Per-robot Δe make the robots learn at different cycles; robot 1 has fallen and robot 4 starts with its
+    target learned.  The physics is left still (a step that returns its state): only the controller and the SA
+    compile.
+    """
+    on, settings, robots = loop
+    settings = settings._replace(sa=settings.sa._replace(target_energy=jnp.asarray([0.15, 0.05, 0.135, 0.05, 0.085,
+                                                                                      0.16])))
+    robots = robots._replace(status=robots.status.at[1].set(task.Verdict.FELL), learned=robots.learned.at[4].set(True))
+
+    def run(group, batched):
+        e = env.Env.of(dataclasses.replace(CONFIG.controller, sa_group=group), mj_model)
+        e = dataclasses.replace(e, physics=e.physics._replace(step=lambda d, c, p: (d, jnp.bool_(True))))
+        step = e.batch_step if batched else jax.vmap(e.step)
+        cycle = lambda r, _: (step(r, settings), r.chain.epoch)
+        out, epochs = jax.jit(lambda r: jax.lax.scan(cycle, r, None, length=40))(robots)
+        return out._replace(chain=out.chain._replace(key=jax.random.key_data(out.chain.key))), np.asarray(epochs)
+
+    plain, epochs = run(1, False)
+    for group in (1, 4):
+        for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(run(group, True)[0])):
+            np.testing.assert_array_equal(a, b)
+    annealed = np.diff(epochs, axis=0) > 0  # [cycle, robot]
+    assert not annealed[:, 1].any() and not annealed[0, 4] and annealed[0, [0, 2, 3, 5]].all()
+    assert (annealed[:, [0, 2, 4, 5]].any(1) & ~annealed[:, [0, 2, 4, 5]].all(1)).sum() >= 10  # only some anneal
+    assert np.all(np.asarray(plain.target)[[0, 2, 4, 5]] >= 1)  # those learned their targets and moved on

@@ -1,6 +1,6 @@
 """The online environment (Algorithms 3-5 in physics): ``init`` / ``step`` over a robot's state, as in Playground.
 
-One control cycle of one robot (``Env.step``; the batch is ``vmap``-ped):
+One control cycle of one robot (``Env.step``: ``sense``, ``learn``, ``act``):
 
 1. observe (``observe.Observer``) and judge the state the last physics step
    left (``task.support``: the fall rule);
@@ -14,8 +14,10 @@ One control cycle of one robot (``Env.step``; the batch is ``vmap``-ped):
    at the set-points), and the verdict (``task.verdict``).
 
 A robot that is no longer running is frozen: its state never changes again, and
-nothing of it reaches the other robots of the batch.  ``make`` batches the
-robots with the engine's one batch runner (``runner.make_batch``).
+nothing of it reaches the other robots of the batch.  A batch's cycle
+(``Env.batch_step``) is ``Env.step`` of each robot, 1 and 3-4 ``vmap``-ped and
+2 run for the robots whose target is pending only (``learn_pending``); ``make``
+batches the robots with the engine's one batch runner (``runner.make_batch``).
 """
 
 from __future__ import annotations
@@ -78,6 +80,54 @@ class Record(NamedTuple):
     error: jax.Array
     status: jax.Array
     target_index: jax.Array
+
+
+class Sensed(NamedTuple):
+    """What a cycle reads before Algorithm 3 runs (``Env.sense``)."""
+
+    obs: Observation
+    single: jax.Array  # on the left foot alone
+    fall: task.Support  # the fall rule's counts after this cycle
+    worst: jax.Array  # the robot's worst_excursion after this cycle
+    task: task.Task  # the energy's data for the current target
+    pending: jax.Array  # running, its current target not learned: Algorithm 3 anneals
+
+
+class Learned(NamedTuple):
+    """What Algorithm 3 gives a cycle (``Env.learn``)."""
+
+    chain: sa.ChainState
+    learned_now: jax.Array  # the current target was learned in this cycle
+    output: jax.Array  # [8] the networks' outputs on the cycle's inputs (used only where learned_now)
+
+
+def learn_pending(learn: Callable[..., Learned], group: int, chains: sa.ChainState, pending: jax.Array,
+                  tasks: task.Task, settings: Settings) -> Learned:
+    """``vmap(learn)(chains, pending, tasks, settings)`` over a batch ``[R]``, run for the pending robots only.
+
+    The pending robots are gathered into groups of ``group`` lanes (the last
+    one padded with idle lanes), and the groups run one after another, each as
+    a vmapped ``learn`` that waits only for its own slowest lane; a robot that
+    is not pending costs nothing (the plain vmap runs every lane until the
+    batch's slowest is done).  A robot's arithmetic is the plain vmap's: its
+    ``chain`` and ``learned_now`` are the same to the bit, and ``output`` is
+    zero where it is not pending (where ``learned_now`` is false).
+    """
+    r = pending.shape[0]
+    g = min(group, r)
+    n_groups = (jnp.sum(pending, dtype=jnp.int32) + g - 1) // g
+    # The pending robots' indices first, then r (no robot): a padding lane's gather clips, its scatter drops.
+    order = jnp.nonzero(pending, size=-(-r // g) * g, fill_value=r)[0]
+    start = Learned(chain=chains, learned_now=jnp.zeros(r, bool), output=jnp.zeros((r, len(task.NET_JOINTS)),
+                                                                                   jnp.float32))
+
+    def run_group(i, out: Learned) -> Learned:
+        lanes = jax.lax.dynamic_slice(order, (i * g,), (g,))
+        take = lambda tree: jax.tree.map(lambda x: x.at[lanes].get(mode="clip"), tree)
+        new = jax.vmap(learn)(take(chains), lanes < r, take(tasks), take(settings))
+        return jax.tree.map(lambda a, b: a.at[lanes].set(b, mode="drop"), out, new)
+
+    return jax.lax.fori_loop(0, n_groups, run_group, start)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -153,52 +203,72 @@ class Env:
         params0 = jax.vmap(lambda k: c.mlp.init(k, settings.sa.task.limits_w))(keys).reshape(-1)
         return robot._replace(chain=self.kernel.init(key, params0, settings.sa._replace(task=t)))
 
-    def step(self, robot: Robot, settings: Settings) -> Robot:
-        """One control cycle (the module docstring's 1-4)."""
+    def sense(self, robot: Robot, settings: Settings) -> Sensed:
+        """The module docstring's 1: what the cycle reads before Algorithm 3 runs."""
         c = self.controller
         obs = self.observe(robot.data, settings)
         single = self.observer.single_support(obs, c.min_support_load)
-        right_loaded = ~single
-        fall = task.support(obs, right_loaded, robot.outside, robot.unsupported, c, self.observer.weight,
-                            self.root_z0)
-        worst = jnp.where(right_loaded, robot.worst_excursion,
-                          jnp.maximum(robot.worst_excursion, kinematics.excursion(obs.com)))
-        # Algorithm 3: learn the current target once (Algorithm 4 keeps the pair); then the physics moves to it.
-        t = self.task_for(robot, obs, single, settings)
+        fall = task.support(obs, ~single, robot.outside, robot.unsupported, c, self.observer.weight, self.root_z0)
+        worst = jnp.where(single, jnp.maximum(robot.worst_excursion, kinematics.excursion(obs.com)),
+                          robot.worst_excursion)
+        # A robot with a verdict anneals no more (its result would be thrown away by the freeze in ``act``).
+        pending = ~robot.learned & (robot.status == Verdict.RUNNING)
+        return Sensed(obs=obs, single=single, fall=fall, worst=worst, task=self.task_for(robot, obs, single, settings),
+                      pending=pending)
+
+    def learn(self, chain: sa.ChainState, pending: jax.Array, t: task.Task, settings: Settings) -> Learned:
+        """The module docstring's 2, Algorithm 3: ``task.learn`` where ``pending``; ``output`` is the networks'
+        outputs after it (the accepted ones where ``learned_now``)."""
+        chain, learned_now = task.learn(self.kernel.step, self.energy, chain, ~pending, t, settings)
+        return Learned(chain=chain, learned_now=learned_now, output=self.outputs(chain.params, t.x))
+
+    def act(self, robot: Robot, sensed: Sensed, learned: Learned, settings: Settings) -> Robot:
+        """The module docstring's 2 (Algorithm 4) to 4, after Algorithm 3 gave ``learned``."""
+        c, obs, t, learned_now = self.controller, sensed.obs, sensed.task, learned.learned_now
         running = robot.status == Verdict.RUNNING
-        # A robot with a verdict anneals no more: its lane of the batch's SA loop would keep the loop at
-        # max_epochs every cycle for a result the freeze below throws away.
-        chain, learned_now = task.learn(self.kernel.step, self.energy, robot.chain, robot.learned | ~running, t,
-                                        settings)
-        out = self.outputs(chain.params, t.x)
-        accepted = jnp.where(learned_now, out, robot.accepted)
-        learned = robot.learned | learned_now
+        right_loaded = ~sensed.single
+        accepted = jnp.where(learned_now, learned.output, robot.accepted)
+        is_learned = robot.learned | learned_now
         dc = settings.delta_c
-        buffer = task.push(robot.buffer, t.x, out, running & learned_now)
+        buffer = task.push(robot.buffer, t.x, learned.output, running & learned_now)
         # Algorithm 5 moves the support ankles' offsets; every set-point ramps by at most Δc.
         balance = robot.balance + jnp.where(right_loaded, 0.0, task.ankle_rule(
             obs.sensors[:4], self.lean, settings.ankle_gain * dc, settings.ankle_deadband,
             c.min_support_load * self.observer.weight))
         goal = task.goal(settings.motion[robot.target][self.observer.biped.moving_dof], accepted, balance)
         command = task.ramp(robot.command, goal, dc)
-        reached = learned & task.reached(goal, command)
+        reached = is_learned & task.reached(goal, command)
         advance = reached & (robot.target < settings.motion.shape[0] - 1)
         # Physics.
         d, finite = self.physics.step(robot.data, self.ctrl(command), settings.perturbation)
         settled = jnp.where(reached & ~advance, robot.settled + 1, 0)  # at the last target
-        status = task.verdict(finite, fall.fell, settled, c.settle)
+        status = task.verdict(finite, sensed.fall.fell, settled, c.settle)
         cycle = robot.cycle + 1
+        chain = learned.chain
         new = Robot(
             data=d,
             chain=chain, command=command, balance=balance, accepted=accepted,
-            target=robot.target + advance.astype(jnp.int32), learned=learned & ~advance,
+            target=robot.target + advance.astype(jnp.int32), learned=is_learned & ~advance,
             error=jnp.where(learned_now, chain.energy, robot.error), cycle=cycle, status=status,
-            finished=jnp.where(status != Verdict.RUNNING, cycle, -1), outside=fall.outside,
-            unsupported=fall.unsupported, settled=settled, worst_excursion=worst, buffer=None)
+            finished=jnp.where(status != Verdict.RUNNING, cycle, -1), outside=sensed.fall.outside,
+            unsupported=sensed.fall.unsupported, settled=settled, worst_excursion=sensed.worst, buffer=None)
         # Freeze a robot that no longer runs; the buffer is left out of the select (it is
         # written in place above, only while running), which would copy it every cycle.
         frozen = jax.tree.map(lambda a, b_: jnp.where(running, a, b_), new, robot._replace(buffer=None))
         return frozen._replace(buffer=buffer)
+
+    def step(self, robot: Robot, settings: Settings) -> Robot:
+        """One control cycle of one robot (the module docstring's 1-4)."""
+        sensed = self.sense(robot, settings)
+        return self.act(robot, sensed, self.learn(robot.chain, sensed.pending, sensed.task, settings), settings)
+
+    def batch_step(self, robots: Robot, settings: Settings) -> Robot:
+        """One control cycle of a batch ``[R]``: ``step`` of each robot, Algorithm 3 over the pending ones only
+        (``learn_pending``)."""
+        sensed = jax.vmap(self.sense)(robots, settings)
+        learned = learn_pending(self.learn, self.controller.sa_group, robots.chain, sensed.pending, sensed.task,
+                                settings)
+        return jax.vmap(self.act)(robots, sensed, learned, settings)
 
     def record(self, robot: Robot, settings: Settings) -> Record:
         """The trajectory sample of ``robot``."""
@@ -231,7 +301,7 @@ def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
     share is one host call per chunk and cycle (``physics.py``).
     """
     env = Env.of(controller, model.load() if m is None else m)
-    batched_step, batched_record = jax.vmap(env.step), jax.vmap(env.record)
+    batched_step, batched_record = env.batch_step, jax.vmap(env.record)
 
     def run_block(robots, settings, n_cycles):
         def inner(r, _):

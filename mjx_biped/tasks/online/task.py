@@ -76,6 +76,8 @@ class Controller:
       record_every: cycles between two trajectory samples.
       robot_block: a device runs its robots in blocks of this many (MJX; on a CPU,
         ``env.make`` runs more than one block per device on one device: two hang).
+      sa_group: Algorithm 3 runs the robots that anneal in a cycle in groups of
+        this many lanes (``env.learn_pending``); results do not depend on it.
       buffer_size: Algorithm 4 pairs kept per robot (a ring).
       height_drop: a root this far (m) below its start has fallen.
       min_support_load: share of the body weight below which the left foot has lost contact.
@@ -88,6 +90,7 @@ class Controller:
     k: int = 100
     record_every: int = 25
     robot_block: int = 64
+    sa_group: int = 1
     buffer_size: int = 1024
     height_drop: float = 0.15
     min_support_load: float = 0.05
