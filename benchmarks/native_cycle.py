@@ -16,7 +16,9 @@ another, median of repeats:
   that leaves the physics as it is: observer, networks, ankle rule, verdicts;
 - ``loop, no SA``: the same with the native step;
 - ``loop``: SA as ``OnlineConfig()`` configures it (the first targets: the
-  robots anneal).
+  robots anneal), as ``env.make`` runs it (``Env.batch_step``: Algorithm 3 for
+  the pending robots only); ``every robot a lane``: ``vmap(Env.step)``, the SA's
+  while-loop over every robot, as before ``env.learn_pending``.
 
     python benchmarks/native_cycle.py                       # print the section
     python benchmarks/native_cycle.py --write BENCHMARKS.md # also replace it there
@@ -98,9 +100,11 @@ def stages(robots: int, repeats: int) -> dict[str, float]:
 
     still = nat._replace(step=lambda d, c, pp: (d, jnp.bool_(True)))
     nosa = settings._replace(max_epochs=jnp.zeros_like(settings.max_epochs))
-    for name, phys, s in (("loop, no physics, no SA", still, nosa), ("loop, no SA", nat, nosa),
-                          ("loop (SA as configured)", nat, settings)):
-        step = jax.vmap(dataclasses.replace(e, physics=phys).step)
+    for name, phys, s, lanes in (("loop, no physics, no SA", still, nosa, False), ("loop, no SA", nat, nosa, False),
+                                 ("loop (SA as configured)", nat, settings, False),
+                                 ("loop (SA as configured), every robot a lane", nat, settings, True)):
+        stepper_env = dataclasses.replace(e, physics=phys)
+        step = jax.vmap(stepper_env.step) if lanes else stepper_env.batch_step
         f = jax.jit(lambda r, s: jax.lax.scan(lambda r, _: (step(r, s), None), r, None, length=CYCLES)[0])
         out[name] = timed(lambda: jax.block_until_ready(f(robots0, s)), repeats)
     return {k: 1e6 * v / CYCLES for k, v in out.items()}
