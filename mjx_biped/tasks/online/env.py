@@ -121,10 +121,14 @@ def learn_pending(learn: Callable[..., Learned], group: int, chains: sa.ChainSta
     start = Learned(chain=chains, learned_now=jnp.zeros(r, bool), output=jnp.zeros((r, len(task.NET_JOINTS)),
                                                                                    jnp.float32))
 
+    # One lane runs unbatched: a vmap of one would select over the whole carry after every epoch.
+    lanes_learn = jax.vmap(learn) if g > 1 else (
+        lambda *a: jax.tree.map(lambda x: x[None], learn(*jax.tree.map(lambda x: x[0], a))))
+
     def run_group(i, out: Learned) -> Learned:
         lanes = jax.lax.dynamic_slice(order, (i * g,), (g,))
         take = lambda tree: jax.tree.map(lambda x: x.at[lanes].get(mode="clip"), tree)
-        new = jax.vmap(learn)(take(chains), lanes < r, take(tasks), take(settings))
+        new = lanes_learn(take(chains), lanes < r, take(tasks), take(settings))
         return jax.tree.map(lambda a, b: a.at[lanes].set(b, mode="drop"), out, new)
 
     return jax.lax.fori_loop(0, n_groups, run_group, start)
