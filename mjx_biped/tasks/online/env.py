@@ -110,8 +110,9 @@ def learn_pending(learn: Callable[..., Learned], group: int, chains: sa.ChainSta
     a vmapped ``learn`` that waits only for its own slowest lane; a robot that
     is not pending costs nothing (the plain vmap runs every lane until the
     batch's slowest is done).  A robot's arithmetic is the plain vmap's: its
-    ``chain`` and ``learned_now`` are the same to the bit, and ``output`` is
-    zero where it is not pending (where ``learned_now`` is false).
+    ``chain`` and ``learned_now`` are the same to the bit (tested for groups
+    of 1 and 4; ``Controller.sa_group``), and ``output`` is zero where it is
+    not pending (where ``learned_now`` is false).
     """
     r = pending.shape[0]
     g = min(group, r)

@@ -77,7 +77,9 @@ class Controller:
       robot_block: a device runs its robots in blocks of this many (MJX; on a CPU,
         ``env.make`` runs more than one block per device on one device: two hang).
       sa_group: Algorithm 3 runs the robots that anneal in a cycle in groups of
-        this many lanes (``env.learn_pending``); results do not depend on it.
+        this many lanes (``env.learn_pending``).  1 (measured fastest) and 2 give
+        the plain vmap's results to the bit; XLA may round other batch sizes
+        differently (groups of up to 4 changed one robot of the default job).
       buffer_size: Algorithm 4 pairs kept per robot (a ring).
       height_drop: a root this far (m) below its start has fallen.
       min_support_load: share of the body weight below which the left foot has lost contact.
