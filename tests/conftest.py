@@ -1,14 +1,19 @@
 """Shared fixtures: compiled engines are built once per session (compiles dominate)."""
 
+import os
+
 import pytest
 
-from mjx_biped.engine import devices
+from mjx_biped.engine import compilation, devices
 from mjx_biped.robot import model
 from mjx_biped.tasks.offline import objective
 
 # As the CLI does: one single-threaded XLA device per core, so every test of the
 # engine also runs its chain sharding (on 2 cores: 2 devices).
 devices.use_cpu_cores()
+# Every test compiles afresh (the CLIs it calls, and their subprocesses, too): no test reads a program an earlier
+# run left in the user's cache; test_compilation checks the cache itself.
+os.environ[compilation.OFF] = "0"
 
 
 @pytest.fixture(scope="session")

@@ -18,7 +18,7 @@ import sys
 import numpy as np
 
 from mjx_biped.cli.args import Parser, add_arguments, add_cluster_arguments, agreed_config, join_cluster
-from mjx_biped.engine import devices, distributed, sa
+from mjx_biped.engine import compilation, devices, distributed, sa
 from mjx_biped.runs import fields, rundir
 from mjx_biped.runs.checkpoint import CheckpointError
 from mjx_biped.tasks.offline import objective, training
@@ -124,6 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     devices.use_cpu_cores()
     try:
         join_cluster(ns, PROG)
+        compilation.use_cache()
         config, run_dir = agreed_config(ns, _config)
         distributed.check_divides(config.chains, "--chains")
         result = training.train(config, run_dir, resume=ns.resume, overwrite=ns.overwrite,

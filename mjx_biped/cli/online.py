@@ -15,7 +15,7 @@ import pathlib
 import sys
 
 from mjx_biped.cli.args import Parser, add_arguments, add_cluster_arguments, agreed_config, join_cluster
-from mjx_biped.engine import devices, distributed
+from mjx_biped.engine import compilation, devices, distributed
 from mjx_biped.runs import rundir
 from mjx_biped.runs.checkpoint import CheckpointError
 from mjx_biped.runs.rundir import ConfigError
@@ -57,6 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     devices.use_cpu_cores()
     try:
         join_cluster(ns, PROG)  # before ``resolve`` starts JAX's backends
+        compilation.use_cache()
         config, run_dir = agreed_config(ns, _config)
         with distributed.agree(ConfigError):
             config.validate()

@@ -11,7 +11,7 @@ import sys
 import jax
 
 from mjx_biped.cli.args import Parser
-from mjx_biped.engine import devices
+from mjx_biped.engine import compilation, devices
 from mjx_biped.runs.checkpoint import CheckpointError
 from mjx_biped.runs.rundir import ConfigError
 from mjx_biped.tasks.online import training
@@ -32,6 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-progress", action="store_true")
     ns = p.parse_args(argv)
     devices.use_cpu_cores()
+    compilation.use_cache()
     try:
         if ns.steps < 1 or ns.batch < 1 or not ns.lr > 0:
             raise ConfigError("--steps and --batch must be positive and --lr > 0")

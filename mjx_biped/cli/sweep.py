@@ -73,10 +73,11 @@ def main(argv: list[str] | None = None) -> int:
         if ns.plan:
             print(plan_text(sweep))
             return 0
-        from mjx_biped.engine import devices
+        from mjx_biped.engine import compilation, devices
 
         devices.use_cpu_cores()
         join_cluster(ns, PROG)
+        compilation.use_cache()
         main_process = distributed.is_main()
         distributed.check_same(f"{sweep.text}\n{sweep.out}\n{ns.max_groups}", "sweeps")
         for g in plan(sweep):  # the batch sharded over the processes: chains (offline), robots (online)

@@ -1,8 +1,7 @@
 """The native step as an XLA FFI custom call (``native_step.cc``): built at first use, loaded, registered.
 
 The C++ source is compiled once per machine and version (its hash, jax's and
-mujoco's) into ``$MJX_BIPED_CACHE`` (default ``$XDG_CACHE_HOME/mjx_biped`` or
-``~/.cache/mjx_biped``) with ``$CXX`` (default ``g++``), against
+mujoco's) into ``compilation.cache_dir()`` with ``$CXX`` (default ``g++``), against
 ``jax.ffi.include_dir()`` and the mujoco wheel's ``include/`` and
 ``libmujoco.so.*`` (the library the Python bindings already loaded, so the
 ``MjModel`` pointers are its own).  Where that fails, ``library()`` prints one
@@ -24,6 +23,7 @@ import tempfile
 import jax
 import mujoco
 
+from mjx_biped.engine.compilation import cache_dir
 from mjx_biped.robot import native
 
 SOURCE = pathlib.Path(__file__).with_name("native_step.cc")
@@ -31,13 +31,6 @@ TARGET = "mjx_biped_native_step"
 # the model of one perturbation (tilt rad, added mass kg) as an mjModel*, or NULL
 RESOLVER = ctypes.CFUNCTYPE(ctypes.c_void_p, ctypes.c_float, ctypes.c_float)
 _KEEP: list = []  # what the contexts point at: the steppers (their models) and resolvers, for the process
-
-
-def cache_dir() -> pathlib.Path:
-    """Where the compiled custom call is kept."""
-    if os.environ.get("MJX_BIPED_CACHE"):
-        return pathlib.Path(os.environ["MJX_BIPED_CACHE"])
-    return pathlib.Path(os.environ.get("XDG_CACHE_HOME") or pathlib.Path.home() / ".cache") / "mjx_biped"
 
 
 def _mujoco_library() -> pathlib.Path:
