@@ -158,11 +158,15 @@ class Problem(NamedTuple):
       incremental: the rank-1 fast path for one-parameter proposals
         (``sa.Incremental``), or None where the network has more than one
         hidden layer.
+      of_outputs: ``of_outputs(out [m, n], w) -> scalar``, the same energy of
+        output postures given directly (no network): its minimum over free
+        outputs bounds every controller's energy from below.
     """
 
     energy: Callable[[jax.Array, Weights], jax.Array]
     report: Callable[[jax.Array, Weights], Report]
     incremental: sa.Incremental | None
+    of_outputs: Callable[[jax.Array, Weights], jax.Array]
 
 
 def make(task: Task, m: mujoco.MjModel | None = None) -> Problem:
@@ -220,4 +224,4 @@ def make(task: Task, m: mujoco.MjModel | None = None) -> Problem:
         return e_of(acts.out, w), acts
 
     incremental = sa.Incremental(prepare=prepare, propose=propose) if len(mlp.sizes) == 3 else None
-    return Problem(energy=energy, report=report, incremental=incremental)
+    return Problem(energy=energy, report=report, incremental=incremental, of_outputs=e_of)
