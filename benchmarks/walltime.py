@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import math
 import os
 import shlex
 import sys
@@ -93,6 +94,29 @@ def adam(label: str, cfg: training.RunConfig, lr: float) -> Stepper:
                    best=lambda s: (np.asarray(s.best_energy), None))  # Adam keeps its point, not its best
 
 
+EVOSAX_POPULATION = 16
+
+
+def evosax_sa(label: str, cfg: training.RunConfig) -> Stepper:
+    """evosax's ``SimulatedAnnealing`` matched to ``cfg``: from the engine's init, Gaussian steps of the norm
+    of one uniform LimitsV step (per-dimension std (b − a)/sqrt(12 P)), k·T from ``cfg``'s T0, cooled by
+    DeltaT every TempVar · K evaluations as our schedule cools (no reheat); 2,000 evaluations per call."""
+    energy = objective.make(cfg.task).energy
+    runner, _ = training.make_engine(cfg)
+    settings, state0 = training.start(cfg, runner)
+    n, pop = cfg.task.mlp.n_params, EVOSAX_POPULATION
+    std = (cfg.limits_v[1] - cfg.limits_v[0]) / math.sqrt(12 * n)
+    opt, defaults = baselines.evosax_algorithm("SimulatedAnnealing", energy, n, pop,
+                                               std_schedule=optax.constant_schedule(std))
+    params = defaults.replace(temperature_init=cfg.t0 / defaults.boltzmann_constant, temperature_limit=0.0,
+                              temperature_decay=cfg.delta_t ** (pop / (cfg.temp_var * cfg.k)))
+    hyper = baselines.EvosaxHyper(params=params, task=jax.tree.map(lambda x: x[0], settings.task))
+    r = baselines.make_runner(opt)
+    return Stepper(label=label, init=lambda: r.init(state0.key[0], state0.params[0], hyper),
+                   advance=lambda s: r.run(s, hyper, CALL_EPOCHS * cfg.k // pop)[0],
+                   best=lambda s: (np.asarray(s.inner.best_fitness), np.asarray(s.inner.best_solution)))
+
+
 def numpy_sa(cfg: training.RunConfig) -> Stepper:
     task = cfg.task
     energy = numpy_energy(tree_of(model.load(), task.support), task, cfg.alpha, cfg.beta)
@@ -104,14 +128,23 @@ def numpy_sa(cfg: training.RunConfig) -> Stepper:
 
 
 def race(stepper: Stepper, marks: tuple[float, ...]) -> dict[float, np.ndarray]:
-    """Best energies ``[C]`` at each mark (s), compile excluded, and the best parameters at the last."""
+    """Best energies ``[C]`` at each mark (s), compile excluded, and the best parameters at the last.
+
+    A mark reads the state of the last call that finished within it: a call (a polish round included)
+    that ends past a mark counts from the next mark on, so no method is given time past a mark.
+    """
     jax.block_until_ready(stepper.advance(stepper.init()) if stepper.warm is None else stepper.warm())  # thrown away
-    state = stepper.init()
-    jax.block_until_ready(state)
+    state, pending = jax.block_until_ready(stepper.init()), None  # pending: (state, its finish time) past a mark
     out, t0 = {}, time.perf_counter()
     for mark in marks:
-        while time.perf_counter() - t0 < mark:
-            state = jax.block_until_ready(stepper.advance(state))
+        if pending is not None and pending[1] <= mark:
+            state, pending = pending[0], None
+        while pending is None and time.perf_counter() - t0 < mark:
+            after = jax.block_until_ready(stepper.advance(state))
+            if (t := time.perf_counter() - t0) <= mark:
+                state = after
+            else:
+                pending = (after, t)
         out[mark] = stepper.best(state)
         log(f"{stepper.label}: {mark:g} s: median {np.median(out[mark][0]):.4f}, best {np.min(out[mark][0]):.4f}")
     return out
@@ -126,6 +159,8 @@ VARIANTS = (
     ("+ speculative proposals, B = 10", {"speculative": 10}),
     ("polish-heavier: 500 steps every 10 epochs", {"polish_every": 10}),
     ("polish-heavier: 2000 steps every 20 epochs", {"polish_steps": 2000}),
+    ("+ 50 L-BFGS steps after each polish's Adam", {"polish_lbfgs_steps": 50}),
+    ("+ 200 L-BFGS steps after each polish's Adam", {"polish_lbfgs_steps": 200}),
 )
 
 
@@ -143,6 +178,9 @@ def methods(energy: str, only: tuple[str, ...] = ()) -> list[Stepper]:
               lambda label: engine(label, variant({"greedy": True}))),
              ("Adam, lr 0.01", lambda label: adam(label, default, 0.01)),
              ("Adam, lr 0.1", lambda label: adam(label, default, 0.1))]
+    if baselines.evosax_missing() is None:
+        rows.append((f"evosax SimulatedAnnealing, matched to the converging default (pop {EVOSAX_POPULATION}, no "
+                     "polish)", lambda label: evosax_sa(label, default)))
     if energy == "paper":
         rows.append(("NumPy single-chain SA (converging default's schedule; 1 chain)", lambda label: numpy_sa(default)))
     return [make(label) for label, make in rows if not only or any(o in label for o in only)]
@@ -158,7 +196,7 @@ def feasible_share(cfg: training.RunConfig, params: np.ndarray | None) -> str:
 
 def cell(x: np.ndarray) -> str:
     q25, q50, q75 = np.percentile(x, [25, 50, 75])
-    return f"{q50:.4f} [{q25:.4f}, {q75:.4f}] {np.min(x):.4f}"
+    return f"{q50:.5f} [{q25:.5f}, {q75:.5f}] {np.min(x):.5f}"
 
 
 def measure(marks: tuple[float, ...], energies: tuple[str, ...] = ("paper", "feasible"),
@@ -187,10 +225,18 @@ def targets(results, marks) -> list[str]:
         (e, feas), = sa_rows
         adam_med, adam_best = min(np.median(a) for a, _ in adam_rows), min(np.min(a) for a, _ in adam_rows)
         if energy == "paper":
-            out.append(f"- paper's energy, {last:g} s: the converging default's median {np.median(e):.4f} ≤ 0.5 × "
-                       f"Adam's best median {adam_med:.4f}: {ok(np.median(e) <= 0.5 * adam_med)}; our best chain "
-                       f"{np.min(e):.4f} ≤ Adam's {adam_best:.4f}: {ok(np.min(e) <= adam_best)}; evosax: not "
-                       "installed, not measured.")
+            # Our best configuration: the converging default or one of its variants, the lowest median.
+            label, e = min(((label, r[last][0]) for label, r, _ in results[energy]
+                            if label.startswith("SA, converging default")), key=lambda x: np.median(x[1]))
+            evosax_rows = finals(energy, "evosax SimulatedAnnealing")
+            es = evosax_rows[0][0] if evosax_rows else None
+            evosax = (f"≤ 0.5 × evosax SA's median {np.median(es):.5f}: {ok(np.median(e) <= 0.5 * np.median(es))}"
+                      if es is not None else f"against evosax: {baselines.evosax_missing() or 'not measured'}")
+            out.append(f"- paper's energy, {last:g} s, our best configuration ({label.removeprefix('SA, ')}): median "
+                       f"{np.median(e):.5f} ≤ 0.5 × Adam's best median {adam_med:.5f}: "
+                       f"{ok(np.median(e) <= 0.5 * adam_med)}; our best chain {np.min(e):.5f} ≤ Adam's "
+                       f"{adam_best:.5f}: {ok(np.min(e) <= adam_best)}; median {evosax}; whether 0.5 × Adam can be "
+                       "reached at all: the free-output bound (`benchmarks/energy_bound.py`).")
         else:
             n_feas = int(feas.split("/")[0])
             out.append(f"- feasible energy, {last:g} s: chains with every posture feasible (converging default) "
@@ -211,7 +257,8 @@ def render(results, marks, command: str, load: tuple[float, float], section: str
     lines = [start, title, "",
              f"Best energy of each of {CHAINS} chains (seed 0; the engine's init in each row's LimitsW: ±2 for the "
              "paper's row, ±0.5 for the others, Adam's and NumPy's included) after each wall time, "
-             "compile excluded (a first compiled call is thrown away, then each method restarts); median "
+             "compile excluded (a first compiled call is thrown away, then each method restarts; a mark reads the "
+             "last compiled call that finished within it, a polish round included); median "
              "[interquartile range] and the best chain; the last column: chains whose 50 output postures are all "
              "feasible at the last mark (COM inside, no geom > 5 mm under the floor, within the MJCF ranges).", ""]
     for energy, rows in results.items():

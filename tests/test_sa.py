@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from mjx_biped.engine import sa
@@ -257,3 +258,30 @@ def test_adaptive_scale_settles_where_acceptance_is_the_target():
     want = -t * np.log(target) / 0.1
     assert abs(np.log(np.median(np.asarray(state.v_scale)) / want)) < 0.15
     assert abs(np.mean(np.asarray(info.accepted)[-20:]) / 50 - target) < 0.05
+
+
+def rosenbrock(params, task):
+    return jnp.sum(100.0 * (params[1:] - params[:-1] ** 2) ** 2 + (1.0 - params[:-1]) ** 2) + 0.0 * task
+
+
+def test_descend_keeps_the_lowest_point_and_lbfgs_polish_goes_lower_than_adam():
+    """``descend`` returns the lowest point it saw (Adam at a large rate overshoots: the last is not the best);
+    L-BFGS after the polish's Adam steps reaches Rosenbrock's minimum (1, …, 1), Adam alone does not."""
+    square = lambda p: jnp.sum(p ** 2)  # Adam at rate 1 from 1 lands on ~0 at its first step, then leaves it
+    p, e = sa.descend(square, jnp.ones(P), 10, optax.adam(1.0))
+    opt, last = optax.adam(1.0), jnp.ones(P)
+    moments = opt.init(last)
+    for _ in range(10):
+        updates, moments = opt.update(jax.grad(square)(last), moments)
+        last = last + updates
+    assert float(e) < 1e-9 and np.all(np.abs(np.asarray(p)) < 1e-4) and float(square(last)) > 0.1
+    f = lambda p: rosenbrock(p, 0.0)
+    settings = settings_for(task=0.0)
+    state = start(sa.make_runner(sa.make_kernel(sa.Config(P, k=4), rosenbrock)), settings, 2)
+    far = jnp.broadcast_to(jnp.linspace(-1.0, 0.5, P), state.best_params.shape)  # Rosenbrock's minimum is 1
+    state = state._replace(best_params=far, best_energy=jax.vmap(jax.vmap(f))(far))
+    adam_only = sa.make_polish(rosenbrock, 100, 0.01)(state, settings)
+    both = sa.make_polish(rosenbrock, 100, 0.01, lbfgs_steps=100)(state, settings)
+    assert np.all(np.asarray(both.best_energy) < 1e-6) and np.all(np.asarray(adam_only.best_energy) > 1e-3)
+    np.testing.assert_allclose(np.asarray(both.best_params), 1.0, atol=1e-2)
+    np.testing.assert_array_equal(np.asarray(both.params), np.asarray(both.best_params))  # the chains moved there

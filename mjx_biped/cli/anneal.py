@@ -104,7 +104,8 @@ def summary_table(result: training.Result) -> str:
           if cfg.exchange_every else []),
         *([f"local polish: {result.polishes} rounds of {cfg.polish_steps} Adam steps (lr {cfg.polish_lr:g}) from each "
            f"chain's best, {result.polishes * (cfg.polish_steps + 1):,} gradient evaluations per chain in this call "
-           "(in the time below)"] if cfg.polish_every else []),
+           + (f", then {cfg.polish_lbfgs_steps} L-BFGS steps (zoom line search)" if cfg.polish_lbfgs_steps else "")
+           + " (in the time below)"] if cfg.polish_every else []),
         f"this call: {n_props:,} proposals in {result.seconds:.1f} s "
         f"({n_props / max(result.seconds, 1e-9):,.0f} proposals/s, compile and checkpoints included)",
     ]

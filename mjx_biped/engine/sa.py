@@ -390,33 +390,54 @@ def make_runner(kernel: Kernel, chain_block: int = 32) -> Runner:
     return Runner(init=jax.jit(_batched(kernel.init)), run=run, probe=None if kernel.probe is None else probe)
 
 
-def make_polish(energy: Energy, steps: int, learning_rate: float) -> Callable[[ChainState, Settings], ChainState]:
+def descend(f: Callable[[jax.Array], jax.Array], params: jax.Array, steps: int,
+            opt: optax.GradientTransformationExtraArgs, line_search: bool = False) -> tuple[jax.Array, jax.Array]:
+    """``steps`` steps of the optax optimiser ``opt`` on ``f`` from ``params``: the lowest point seen and its
+    value (``steps`` + 1 points with the last; a NaN is never the lowest).
+
+    ``line_search``: ``opt`` is L-BFGS with its line search (``optax.lbfgs``), whose state holds the value
+    and gradient at the next point, so no step evaluates ``f`` twice there.
+    """
+    value_and_grad = (optax.value_and_grad_from_state(f) if line_search
+                      else lambda p, state: jax.value_and_grad(f)(p))
+
+    def step(carry, _):
+        p, state, best_p, best_e = carry
+        e, g = value_and_grad(p, state=state)
+        better = e < best_e  # a NaN energy is never better
+        updates, state = opt.update(g, state, p, value=e, grad=g, value_fn=f)
+        return (optax.apply_updates(p, updates), state, jnp.where(better, p, best_p),
+                jnp.where(better, e, best_e)), None
+
+    (p, _, best_p, best_e), _ = jax.lax.scan(step, (params, opt.init(params), params, jnp.inf), None, length=steps)
+    e = f(p)
+    return jnp.where(e < best_e, p, best_p), jnp.minimum(best_e, jnp.where(jnp.isnan(e), jnp.inf, e))
+
+
+def make_polish(energy: Energy, steps: int, learning_rate: float, lbfgs_steps: int = 0
+                ) -> Callable[[ChainState, Settings], ChainState]:
     """Local polishing of every chain's best (the idea of ``scipy.optimize.dual_annealing``): SA finds the
-    basin, ``steps`` Adam steps (optax) descend it.
+    basin, a local method (optax) descends it.
 
     Returns ``polish(state [S, C], settings [S]) -> state``, compiled: from each chain's ``best_params``,
-    Adam runs ``steps`` gradient steps (``steps`` + 1 energy evaluations with the last point's); where the
-    lowest energy seen is below ``best_energy``, the chain moves there (current and best parameters) and
-    a chain newly at or below the target energy converges at its current epoch.
+    ``steps`` Adam steps at ``learning_rate`` (``steps`` + 1 gradient evaluations with the last point's),
+    then, from the lowest point they saw, ``lbfgs_steps`` L-BFGS steps with optax's zoom line search (a
+    step evaluates the energy and its gradient until the line search's conditions hold; 0: none).  Where
+    the lowest energy seen is below ``best_energy``, the chain moves there (current and best parameters)
+    and a chain newly at or below the target energy converges at its current epoch.
     """
-    opt = optax.adam(learning_rate)
+    adam = optax.adam(learning_rate)
 
-    def descend(params, task):
-        def step(carry, _):
-            p, moments, best_p, best_e = carry
-            e, g = jax.value_and_grad(energy)(p, task)
-            better = e < best_e  # a NaN energy is never better
-            updates, moments = opt.update(g, moments, p)
-            return (optax.apply_updates(p, updates), moments, jnp.where(better, p, best_p),
-                    jnp.where(better, e, best_e)), None
-
-        (p, _, best_p, best_e), _ = jax.lax.scan(step, (params, opt.init(params), params, jnp.inf), None,
-                                                 length=steps)
-        e = energy(p, task)
-        return jnp.where(e < best_e, p, best_p), jnp.minimum(best_e, jnp.where(jnp.isnan(e), jnp.inf, e))
+    def descend_chain(params, task):
+        f = lambda p: energy(p, task)
+        params, e = descend(f, params, steps, adam)
+        if not lbfgs_steps:
+            return params, e
+        polished, e_lbfgs = descend(f, params, lbfgs_steps, optax.lbfgs(), line_search=True)
+        return jnp.where(e_lbfgs < e, polished, params), jnp.minimum(e, e_lbfgs)
 
     def polish_chain(state: ChainState, settings: Settings) -> ChainState:
-        params, e = descend(state.best_params, settings.task)
+        params, e = descend_chain(state.best_params, settings.task)
         better = e < state.best_energy
         pick = lambda new, old: jnp.where(better, new, old)
         newly = (state.converged_epoch < 0) & (pick(e, state.best_energy) <= settings.target_energy)

@@ -4,7 +4,8 @@ Eq. 3 (``objective``) depends on a network only through its m output postures
 ``Y [m, n]``.  Whatever the weights, a controller's outputs are one particular
 Y, so ``min_Y E(Y)`` bounds the energy of every controller from below, Adam's
 and SA's alike.  ``minimise`` descends E over free outputs from many starts:
-Adam with a decaying learning rate, then L-BFGS (optax) with a line search,
+Adam with a decaying learning rate, then L-BFGS (optax) with a line search
+(``sa.descend``, the engine's local polish),
 in the dtype of the starts (float64 where ``jax.enable_x64`` is
 on).  E is not convex (the COM is a trigonometric function of the joints), so
 the lowest value found is the bound as well as it can be computed: an upper
@@ -19,6 +20,8 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import optax
+
+from mjx_biped.engine import sa
 
 
 class Descent(NamedTuple):
@@ -41,42 +44,6 @@ def starts(x: jax.Array, key: jax.Array, scales: tuple[float, ...], per_scale: i
     return x + noise * jnp.repeat(jnp.asarray(scales, x.dtype), per_scale)[:, None, None]
 
 
-def _adam(f: Callable, y0: jax.Array, lr: float, steps: int) -> tuple[jax.Array, jax.Array]:
-    """``steps`` Adam steps on ``f`` from ``y0``, the learning rate cosine-decayed from ``lr`` to lr/100;
-    returns the lowest point seen and its value (a NaN is never the lowest)."""
-    opt = optax.adam(optax.cosine_decay_schedule(lr, steps, alpha=0.01))
-
-    def step(carry, _):
-        y, moments, best_y, best_e = carry
-        e, g = jax.value_and_grad(f)(y)
-        better = e < best_e
-        updates, moments = opt.update(g, moments, y)
-        return (optax.apply_updates(y, updates), moments, jnp.where(better, y, best_y),
-                jnp.where(better, e, best_e)), None
-
-    inf = jnp.asarray(jnp.inf, y0.dtype)
-    (_, _, best_y, best_e), _ = jax.lax.scan(step, (y0, opt.init(y0), y0, inf), None, length=steps)
-    return best_y, best_e
-
-
-def _lbfgs(f: Callable, y0: jax.Array, steps: int) -> tuple[jax.Array, jax.Array]:
-    """``steps`` L-BFGS steps (optax's zoom line search) on ``f`` from ``y0``; the lowest point seen."""
-    opt = optax.lbfgs()
-    value_and_grad = optax.value_and_grad_from_state(f)
-
-    def step(carry, _):
-        y, state, best_y, best_e = carry
-        e, g = value_and_grad(y, state=state)
-        better = e < best_e
-        updates, state = opt.update(g, state, y, value=e, grad=g, value_fn=f)
-        return (optax.apply_updates(y, updates), state, jnp.where(better, y, best_y),
-                jnp.where(better, e, best_e)), None
-
-    (y, _, best_y, best_e), _ = jax.lax.scan(step, (y0, opt.init(y0), y0, f(y0)), None, length=steps)
-    e = f(y)
-    return jnp.where(e < best_e, y, best_y), jnp.minimum(best_e, jnp.where(jnp.isnan(e), jnp.inf, e))
-
-
 def minimise(of_outputs: Callable, weights, y0: jax.Array, adam_steps: int = 20000, adam_lr: float = 0.01,
              lbfgs_steps: int = 500) -> Descent:
     """Minimises ``E(Y) = of_outputs(Y, weights)`` over free outputs from each start ``y0 [R, m, n]``.
@@ -85,16 +52,18 @@ def minimise(of_outputs: Callable, weights, y0: jax.Array, adam_steps: int = 200
       of_outputs: ``objective.Problem.of_outputs`` (Eq. 3 of the outputs, no network).
       weights: its ``objective.Weights`` (cast to the starts' dtype).
       y0: the starts (their dtype is the computation's).
-      adam_steps: Adam steps (learning rate ``adam_lr`` cosine-decayed to 1 %); 0: none.
+      adam_steps: Adam steps (learning rate ``adam_lr`` cosine-decayed to 1 %; ``sa.descend``); 0: none.
       adam_lr: Adam's initial learning rate (rad).
-      lbfgs_steps: L-BFGS steps after Adam.
+      lbfgs_steps: L-BFGS steps after Adam (optax's zoom line search).
     """
     weights = jax.tree.map(lambda a: jnp.asarray(a, y0.dtype), weights)
     f = lambda y: of_outputs(y, weights)
 
+    adam = optax.adam(optax.cosine_decay_schedule(adam_lr, max(adam_steps, 1), alpha=0.01))
+
     def one(y):
-        y, e_adam = _adam(f, y, adam_lr, adam_steps) if adam_steps else (y, f(y))
-        y, e = _lbfgs(f, y, lbfgs_steps)
+        y, e_adam = sa.descend(f, y, adam_steps, adam)
+        y, e = sa.descend(f, y, lbfgs_steps, optax.lbfgs(), line_search=True)
         return y, e, e_adam
 
     outputs, energy, adam_energy = jax.jit(jax.vmap(one))(y0)

@@ -91,6 +91,10 @@ class RunConfig(JsonConfig):
                               help="Adam steps of one polish (S + 1 gradient evaluations per chain, counted)")
     polish_lr: float = param(0.01, group="beyond", metavar="LR", low=0.0, low_open=True,
                              help="Adam's learning rate in a polish")
+    polish_lbfgs_steps: int = param(0, group="beyond", metavar="L", low=0, note="0 = Adam alone",
+                                    help="L-BFGS steps after the Adam steps of each polish, from the lowest point "
+                                         "they saw (optax's zoom line search: a few energy and gradient evaluations "
+                                         "a step; 0: none)")
     speculative: int = param(1, group="beyond", metavar="B", low=1, note="1 = the sequential chain",
                              help="speculative proposals: evaluate B proposals from the same state at once and take "
                                   "the first accepted (the rest discarded); an epoch is K / B rounds, B must divide K")

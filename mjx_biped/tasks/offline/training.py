@@ -227,7 +227,7 @@ def polish_rounds(config: RunConfig, counts: np.ndarray | None = None):
     or None without; ``counts`` (``[1]``) accumulates the polish rounds run."""
     if not config.polish_every:
         return None
-    polish = _polish(config.task, config.polish_steps, config.polish_lr)
+    polish = _polish(config.task, config.polish_steps, config.polish_lr, config.polish_lbfgs_steps)
 
     def after_chunk(state: sa.ChainState, epoch: int, settings: sa.Settings) -> sa.ChainState:
         if epoch % config.polish_every:
@@ -239,8 +239,8 @@ def polish_rounds(config: RunConfig, counts: np.ndarray | None = None):
 
 
 @functools.cache
-def _polish(task: objective.Task, steps: int, learning_rate: float):
-    return sa.make_polish(objective.make(task).energy, steps, learning_rate)
+def _polish(task: objective.Task, steps: int, learning_rate: float, lbfgs_steps: int):
+    return sa.make_polish(objective.make(task).energy, steps, learning_rate, lbfgs_steps)
 
 
 def between_chunks(config: RunConfig, settings: sa.Settings, swaps: np.ndarray | None = None,
