@@ -6,10 +6,12 @@ call is run and thrown away, then the method restarts from its initial
 state and the clock starts).  Rows: the paper's settings, the CLI's
 converging default (``config.CONVERGING``: local polishing included), that
 default without the polish, the default with each engine variant (adaptive
-proposal scale, speculative proposals) and with more of the time given to
-the polish, greedy (T = 0), Adam at two learning rates,
-and a plain NumPy single-chain SA (``benchmarks/offline.py``'s, one chain, the
-paper's energy only); evosax's ``SimulatedAnnealing`` where installed.  Per
+proposal scale, speculative proposals), with more of the time given to
+the polish and with L-BFGS steps after the polish's Adam, greedy (T = 0), Adam at
+two learning rates, and a plain NumPy single-chain SA (``benchmarks/offline.py``'s,
+one chain, the paper's energy only); evosax's ``SimulatedAnnealing`` matched to
+the default (``evosax_sa``) where the ``[evosax]`` extra is installed.  A mark
+reads the last compiled call that finished within it (``race``).  Per
 mark: median, interquartile range and best chain of the best energies; at the
 last mark, the share of chains whose 50 output postures are all feasible.
 
