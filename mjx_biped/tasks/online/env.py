@@ -303,7 +303,8 @@ def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
     The robots (and their settings) are sharded over the local devices; with
     MJX a device runs them in blocks of ``controller.robot_block`` (on a CPU, a
     batch of more than one block per device on one device), natively a device's
-    share is one host call per chunk and cycle (``physics.py``).
+    share is one custom call per cycle (``physics.py``; one host call per chunk of
+    robots where the custom call could not be built).
     """
     env = Env.of(controller, model.load() if m is None else m)
     batched_step, batched_record = env.batch_step, jax.vmap(env.record)
