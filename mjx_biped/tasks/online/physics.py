@@ -153,20 +153,22 @@ def chunk_robots(nstate: int) -> int:
     return max(1, (ASYNC_COPY_BYTES - 1) // (8 * nstate))
 
 
+def _host_data(m: mujoco.MjModel, state: np.ndarray, warm: np.ndarray, sensordata: np.ndarray) -> NativeData:
+    """``NativeData [R, ...]`` of the host's float64 ``state``, ``warm`` start and ``sensordata`` (each ``[R, ...]``)."""
+    return NativeData(state=_bits(state), warmstart=_bits(warm), sensordata=sensordata.astype(np.float32),
+                      qpos=state[:, 1:1 + m.nq].astype(np.float32))  # qpos in the state vector (time, qpos, qvel)
+
+
 def _host_step(stepper: native.Stepper, m: mujoco.MjModel):
     """``host(tilt, added_mass, state, warm, ctrl, sensordata, qpos) -> (NativeData, ok)`` for ``pure_callback``:
     ``stepper.step`` of the batch, the robots it could not step left as they were."""
-    qpos = slice(1, 1 + m.nq)  # in the state vector (time, qpos, qvel)
 
-    def host(tilt, added_mass, state, warm, ctrl, sensordata, qpos_old):
+    def host(tilt, added_mass, state, warm, ctrl, sensordata, qpos):
         flat = lambda x: np.asarray(x).reshape(-1, x.shape[-1])
-        new, warm_new, sd, ok = stepper.step(tilt, added_mass, _f64(flat(state)), _f64(flat(warm)),
-                                             flat(ctrl).astype(np.float64))
+        *new, ok = stepper.step(tilt, added_mass, _f64(flat(state)), _f64(flat(warm)), flat(ctrl).astype(np.float64))
+        old = NativeData(state=state, warmstart=warm, sensordata=sensordata, qpos=qpos)
         keep = lambda a, b: np.where(ok[:, None], a, flat(b)).reshape(b.shape)
-        out = NativeData(state=keep(_bits(new), state), warmstart=keep(_bits(warm_new), warm),
-                         sensordata=keep(sd.astype(np.float32), sensordata),
-                         qpos=keep(new[:, qpos].astype(np.float32), qpos_old))
-        return out, ok.reshape(tilt.shape)
+        return jax.tree.map(keep, _host_data(m, *new), old), ok.reshape(tilt.shape)
 
     return host
 
@@ -221,9 +223,7 @@ def make_native(m: mujoco.MjModel, threads: int | None = None, ffi: bool = True)
     native_step = _ffi_step(stepper, lib, shape) if lib else _callback_step(stepper, m, shape)
 
     def host_init(tilt, added_mass):
-        state, warm, sensordata = stepper.initial(tilt, added_mass)
-        out = NativeData(state=_bits(state), warmstart=_bits(warm), sensordata=sensordata.astype(np.float32),
-                         qpos=state[:, 1:1 + m.nq].astype(np.float32))
+        out = _host_data(m, *stepper.initial(tilt, added_mass))
         return jax.tree.map(lambda x: x.reshape(*tilt.shape, *x.shape[1:]), out)
 
     def init(p: Perturbation) -> NativeData:
