@@ -32,12 +32,12 @@ watchdog_minutes = 10.0
 tilt_deg = [0.0, 2.0]
 added_mass = [{mass}]
 """
-PER_ROBOT = ("status", "finished", "sa_epochs", "worst_excursion", "targets", "com")
+PER_ROBOT = ("status", "finished", "sa_epochs", "worst_excursion", "targets", "longest_wait", "com")
 
 
-def tiny_file(tmp_path, name, group_chains=2, mass="0.0"):
+def tiny_file(tmp_path, name, group_chains=2, mass="0.0", extra=""):
     path = tmp_path / f"{name}.toml"
-    path.write_text(TINY.format(out=tmp_path / name, group_chains=group_chains, mass=mass))
+    path.write_text(extra + TINY.format(out=tmp_path / name, group_chains=group_chains, mass=mass))
     return path
 
 
@@ -81,7 +81,7 @@ def test_outputs_and_resume(resumed):
     rows = list(csv.DictReader((out / "summary.csv").open()))
     assert [r["label"] for r in rows] == list(resumed.labels) and all(r["robots"] == "2" for r in rows)
     for r, c in zip(rows, cells(resumed)):
-        shares = [float(r[f"{v}_share"]) for v in ("completed", "fell", "diverged", "timeout")]
+        shares = [float(r[f"{v}_share"]) for v in ("completed", "fell", "diverged", "stalled", "timeout")]
         assert math.isclose(sum(shares), 1.0)
         k = int(np.sum(c.data["status"] == 1))
         assert (float(r["completed_ci_low"]), float(r["completed_ci_high"])) == pytest.approx(wilson(k, 2))
@@ -96,13 +96,19 @@ def test_outputs_and_resume(resumed):
 
 
 @pytest.mark.timeout(400)
-def test_a_cell_is_an_online_run_alone_and_does_not_depend_on_its_group(resumed, tmp_path):
+def test_a_cell_is_an_online_run_alone_and_does_not_depend_on_its_group_or_lane(resumed, tmp_path):
     packed = sweep.load(tiny_file(tmp_path, "packed", group_chains=4))
+    # The same 4 robots through 2 lanes: robots 2 and 3 start at cycle 0 once 0 and 1 time out at 200.
+    laned = sweep.load(tiny_file(tmp_path, "laned", group_chains=4, extra="lanes = 2\n"))
     assert len(sweep.plan(packed)) == 1 and len(sweep.plan(resumed)) == 2
     sweep.run(packed, progress=False)
-    for a, b in zip(cells(resumed), cells(packed)):
+    sweep.run(laned, progress=False)
+    for a, b, c in zip(cells(resumed), cells(packed), cells(laned)):
         for k in PER_ROBOT:
             np.testing.assert_array_equal(a.data[k], b.data[k], err_msg=f"{a.label} {k}")
+            np.testing.assert_array_equal(a.data[k], c.data[k], err_msg=f"{a.label} {k} (lanes)")
+    group = sweep.plan(laned)[0].id
+    assert load_group(laned, sweep.plan(laned)[0])["robot_steps"] == 2 * 400, group  # 2 lanes x 2 x 200 cycles
     clean = cells(resumed)[0]
     config = dataclasses.replace(resumed.configs[0], seed=sweep.run_seed(resumed.configs[0]))
     alone = training.run(config, tmp_path / "alone", progress=False)
@@ -173,7 +179,7 @@ def test_report_verdicts_and_envelope_edges_from_given_verdicts():
                      data={"status": status(completed[c.tilt_deg]), "finished": np.full(64, 25000, np.int32),
                            "sa_epochs": np.full(64, 3000, np.int32), "worst_excursion": np.full(64, -0.05, np.float32),
                            "targets": np.full(64, 51, np.int16), "n_targets": np.int16(51),
-                           "cycles_run": np.int32(26000)})
+                           "longest_wait": np.full(64, 40, np.int32), "cycles_run": np.int32(26000)})
              for i, (label, c) in enumerate(zip(sw.labels, sw.configs))]
     rows = [online_report.summary_row(c) for c in cells]
     report = online_report.report_md(sw, cells, rows, (1000, 1.0))
@@ -209,3 +215,26 @@ def test_a_batch_that_all_falls_ends_at_once_with_its_table(tmp_path):
         rows = list(csv.DictReader(f))
     assert len(rows) == 2 and all(float(r["fell_share"]) == 1.0 for r in rows)
     assert all(int(r["cycles_run"]) <= 300 for r in rows), [r["cycles_run"] for r in rows]
+
+
+def test_stalled_robots_end_at_stall_cycles_and_their_lanes_take_the_next(tmp_path):
+    """An error no SA reaches (Δe = 1e-9) with stall_cycles = 60: every robot stalls at its cycle 60, then
+    its lane takes the next robot; the group ends after two chunks of 100 cycles."""
+    path = tiny_file(tmp_path, "stalls", group_chains=4, extra="lanes = 2\ndelta_e = 1e-9\nstall_cycles = 60\n")
+    path.write_text(path.read_text().replace("max_cycles = 200", "max_cycles = 40000"))
+    assert sweep_cli.main([str(path), "--no-progress"]) == 0
+    sw = sweep.load(path)
+    for c in cells(sw):
+        assert list(c.data["status"]) == [4, 4] and list(c.data["finished"]) == [60, 60]
+        assert list(c.data["longest_wait"]) == [60, 60] and c.data["sa_epochs"].min() == 60 * 4
+    assert load_group(sw, sweep.plan(sw)[0])["robot_steps"] == 2 * 200
+    rows = list(csv.DictReader((sw.out / "summary.csv").open()))
+    assert all(float(r["stalled_share"]) == 1.0 and r["longest_wait_max"] == "60" for r in rows)
+    assert "| 100 % | 0 % |" in (sw.out / "REPORT.md").read_text()  # stalled, timed out
+
+
+def test_lanes_is_an_online_sweep_key(capsys, tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text(f'out = "{tmp_path / "out"}"\nlanes = 4\nchains = 4\nepochs = 10\n[grid]\nt0 = [1.0]\n')
+    assert sweep_cli.main([str(path), "--no-progress"]) == 2
+    assert "lanes: only online sweeps" in capsys.readouterr().err and not (tmp_path / "out").exists()

@@ -27,7 +27,7 @@ def parser() -> argparse.ArgumentParser:
                     "static shapes allow. Writes summary.csv, figures and REPORT.md (offline: curves.npz; online: "
                     "traces.npz, envelope.png, com_traces.png) into the sweep's directory. A stopped sweep resumes "
                     "where it stopped (finished groups are kept); a finished one does nothing.",
-        epilog="File keys: task, out, baseline, heatmap, thresholds, group_chains, description, [grid] (lists of "
+        epilog="File keys: task, out, baseline, heatmap, thresholds, group_chains, lanes (online), description, [grid] (lists of "
                "values), [[setting]] (label + fields), and any RunConfig field (t0, delta_t, temp_var, delta_epoch, "
                "t_reheat, limits_w, limits_v, k, alpha, beta, greedy, block, hidden, chains = seeds per setting, "
                "epochs, seed, target_energy, ...) or OnlineConfig field (motion, tilt_deg, added_mass, delta_c, delta_e, "

@@ -40,49 +40,123 @@ def cell_settings(config: OnlineConfig) -> task.Settings:
                           motion=jnp.broadcast_to(jnp.asarray(postures), (n, *postures.shape)))
 
 
+def _outcome(r: env.Robot) -> dict:
+    """What a group keeps of a robot's last state."""
+    return {"status": r.status, "finished": r.finished, "cycle": r.cycle, "sa_epochs": r.chain.epoch,
+            "worst_excursion": r.worst_excursion, "targets": r.target + r.learned, "longest_wait": r.longest_wait}
+
+
+class Lanes:
+    """A group's robots stepped ``lanes`` at a time: a lane whose robot has its verdict (or reached
+    ``max_cycles``) takes the group's next robot, so a finished robot stops costing cycles.
+
+    Each robot runs from its own cycle 0 whichever lane it gets and whenever
+    (lanes change only between chunks, at a multiple of ``record_every``); its
+    arithmetic is that of the robot alone (a batch's lanes never meet), so the
+    group's results do not depend on ``lanes`` (tested).  A lane left without a
+    robot keeps its last one frozen or, timed out, driving on without SA
+    (``max_epochs`` 0), its results already taken.
+    """
+
+    def __init__(self, robots: env.Robot, settings: task.Settings, lanes: int, max_cycles: int):
+        import jax
+
+        self.pool, self.pool_settings, self.max_cycles = robots, settings, max_cycles
+        self.robot = np.arange(min(lanes, robots.cycle.shape[0]))  # the robot in each lane; -1: none
+        self.next = len(self.robot)
+        self.robots, self.settings = (jax.tree.map(lambda x: x[self.robot], t) for t in (robots, settings))
+        self.cycle = np.zeros(len(self.robot), np.int64)
+        self.outcomes: dict[int, dict] = {}  # robot -> ``_outcome`` (host)
+
+    def chunk(self, rule: Callable[[int], int]) -> int:
+        """Cycles in the next chunk: ``rule``'s, cut so that no robot runs past ``max_cycles`` (0: all done)."""
+        live = self.robot >= 0
+        return rule(int(self.cycle[live].max())) if live.any() else 0
+
+    def refill(self, robots: env.Robot) -> None:
+        """After a chunk: takes the outcomes of the lanes whose robot is done and hands them the next robots."""
+        import jax
+        import jax.numpy as jnp
+
+        self.robots = robots
+        status, cycle = distributed.host((robots.status, robots.cycle))
+        self.cycle = np.array(cycle)
+        done = np.flatnonzero((self.robot >= 0) & ((status != task.Verdict.RUNNING) | (self.cycle >= self.max_cycles)))
+        if not len(done):
+            return
+        host = distributed.host(robots)
+        outcome = _outcome(host)
+        for lane in done:
+            self.outcomes[int(self.robot[lane])] = {k: np.asarray(v[lane]) for k, v in outcome.items()}
+        fresh = np.arange(self.next, min(self.next + len(done), self.pool.cycle.shape[0]))
+        lanes, idle = done[:len(fresh)], done[len(fresh):]
+        self.next += len(fresh)
+        self.robot[done], self.robot[lanes], self.cycle[lanes] = -1, fresh, 0
+        put = lambda old, new: jax.tree.map(lambda a, b: jnp.asarray(a).at[lanes].set(b[fresh]), old, new)
+        self.robots, settings = put(host, self.pool), put(self.settings, self.pool_settings)
+        self.settings = settings._replace(max_epochs=settings.max_epochs.at[idle].set(0))
+
+    def outcome(self) -> dict[str, np.ndarray]:
+        """Every robot's ``_outcome``, ``[N]`` in the group's order (once every lane is empty)."""
+        return {k: np.stack([self.outcomes[i][k] for i in range(len(self.outcomes))]) for k in self.outcomes[0]}
+
+
 def run_group(sweep: Sweep, group: Group, on_chunk: Callable[[int], None] = lambda n: None) -> dict[str, np.ndarray]:
     """Runs one online group to its end; returns per-robot arrays ``[S, C]`` and COM traces ``[S, C, T, 2]``.
 
-    Besides them, ``seconds`` (this call's wall time, compile included) and
-    ``robot_steps`` (robots stepped, padding included, × cycles run) are the
-    group's.  ``on_chunk(robot_cycles)`` is called after each chunk (the progress bar).
+    Its robots run ``sweep.lanes`` at a time (``Lanes``; the padding of a last,
+    smaller group left out), or all at once (the padding included, so that the
+    group reuses the others' program).  Besides them, ``seconds`` (this call's
+    wall time, compile included) and ``robot_steps`` (lanes × cycles stepped:
+    the cost) are the group's.  ``on_chunk(robot_cycles)`` is called after each
+    chunk (the progress bar).
     """
     import jax
     import jax.numpy as jnp
 
     t_start = time.perf_counter()
-    members = group.members + group.members[-1:] * (group.slots - len(group.members))
+    real = len(group.members)
+    members = group.members if sweep.lanes else group.members + group.members[-1:] * (group.slots - real)
     runs = run_configs(sweep, members)
     static = group.static
     online = env.make(static.controller)
     cells = [cell_settings(c) for c in runs]
     stack = lambda trees: jax.tree.map(lambda *xs: jnp.concatenate(xs, 0), *trees)
     settings = stack(cells)
-    robots = stack([training.init_robots(c, online, s) for c, s in zip(runs, cells)])
-    records = []  # per chunk: (the cycles of its samples [n], COM [n, R, 2])
+    n = len(members) * static.chains
+    pool = Lanes(stack([training.init_robots(c, online, s) for c, s in zip(runs, cells)]), settings,
+                 sweep.lanes or n, static.max_cycles)
     every = static.record_every
-    done = loop.run(robots, 0, static.max_cycles, lambda r, n: online.run(r, settings, n),
-                    training.chunk_rule(static), sink=lambda first, rec: records.append(
-                        (first + every * np.arange(1, len(rec.com) + 1), np.asarray(rec.com))),
-                    stop=training.decided, progress=lambda n, r, rec: on_chunk(n * len(runs) * static.chains),
+    com = np.full((n, static.max_cycles // every, 2), np.nan, np.float32)  # each robot's samples, its own cycles
+
+    def sink(_, rec: env.Record) -> None:
+        cycle, xy = np.asarray(rec.cycle), np.asarray(rec.com)  # [T, lanes]
+        for lane in np.flatnonzero(pool.robot >= 0):
+            at = cycle[:, lane] // every - 1
+            com[pool.robot[lane], at[at >= 0]] = xy[at >= 0, lane]
+
+    def after(state, _):
+        pool.refill(state)
+        return pool.robots
+
+    done = loop.run(pool.robots, 0, n * static.max_cycles, lambda r, c: online.run(r, pool.settings, c),
+                    lambda _: pool.chunk(training.chunk_rule(static)), sink=sink, after_chunk=after,
+                    progress=lambda c, r, rec: on_chunk(c * len(pool.robot)),
                     watchdog=loop.watchdog(static.watchdog_minutes, f"python -m mjx_biped.sweep: group {group.id}"))
-    real, shape = len(group.members), (group.slots, static.chains)
-    per = lambda x: np.asarray(x).reshape(*shape, *np.shape(x)[1:])[:real]
-    r = distributed.host(done.state)  # several processes: the group's robots whole on each
-    finished = per(r.finished)
-    cycle = np.concatenate([c for c, _ in records], 0)  # [T]
-    com = np.moveaxis(np.concatenate([x for _, x in records], 0), 0, 1)  # [R, T, 2]
-    com = per(com).astype(np.float32)
+    o = {k: np.asarray(v).reshape(len(members), static.chains)[:real] for k, v in pool.outcome().items()}
+    ran = np.where(o["finished"] >= 0, o["finished"], o["cycle"])  # cycles each robot ran
+    samples = int(ran.max()) // every
+    cycle = every * np.arange(1, samples + 1)
+    com = com.reshape(len(members), static.chains, *com.shape[1:])[:real, :, :samples]
     # After its verdict a robot is frozen: its trace ends there.
-    ended = (finished[..., None] >= 0) & (cycle[None, None, :] > finished[..., None])
-    com[ended] = np.nan
+    com[(o["finished"][..., None] >= 0) & (cycle > o["finished"][..., None])] = np.nan
     each = lambda x: np.broadcast_to(x, (real, *np.shape(x))).copy()  # a value shared by the group, per setting
     return {
         "members": np.array(cache.members_json(sweep, group)),
-        "seconds": np.float64(time.perf_counter() - t_start), "robot_steps": np.int64(np.prod(shape) * done.step),
-        "status": per(r.status).astype(np.int8), "finished": finished.astype(np.int32),
-        "sa_epochs": per(r.chain.epoch).astype(np.int32), "worst_excursion": per(r.worst_excursion).astype(np.float32),
-        "targets": (per(r.target) + per(r.learned)).astype(np.int16),
-        "n_targets": each(np.int16(settings.motion.shape[1])), "cycles_run": each(np.int32(done.step)),
+        "seconds": np.float64(time.perf_counter() - t_start), "robot_steps": np.int64(len(pool.robot) * done.step),
+        "status": o["status"].astype(np.int8), "finished": o["finished"].astype(np.int32),
+        "sa_epochs": o["sa_epochs"].astype(np.int32), "worst_excursion": o["worst_excursion"].astype(np.float32),
+        "targets": o["targets"].astype(np.int16), "longest_wait": o["longest_wait"].astype(np.int32),
+        "n_targets": each(np.int16(settings.motion.shape[1])), "cycles_run": ran.max(axis=1).astype(np.int32),
         "record_cycle": each(cycle.astype(np.int32)), "com": com,
     }

@@ -1,7 +1,7 @@
 """An online sweep's outputs: ``summary.csv``, ``envelope.png``, the COM traces and ``REPORT.md``.
 
 Each cell (an online setting) is judged from its robots' verdicts
-(``Verdict``): the shares that completed, fell and diverged with Wilson 95 %
+(``Verdict``): the shares that completed, fell, diverged and stalled with Wilson 95 %
 intervals (``stats.wilson``), cycles to complete, the worst COM excursion
 against the support limit (m beyond ±0.085; negative: always inside) and the
 SA epochs spent.  The envelope is read over floor tilt × added mass, one panel
@@ -62,9 +62,9 @@ def share(cells: list[Setting], verdict: Verdict) -> Share:
 
 SUMMARY_STATS = ("robots", "run_seed", "completed_share", "completed_ci_low", "completed_ci_high", "fell_share",
                  "fell_ci_low", "fell_ci_high", "diverged_share", "diverged_ci_low", "diverged_ci_high",
-                 "timeout_share", "cycles_to_complete_median", "cycles_to_complete_q25", "cycles_to_complete_q75",
+                 "stalled_share", "stalled_ci_low", "stalled_ci_high", "timeout_share", "cycles_to_complete_median", "cycles_to_complete_q25", "cycles_to_complete_q75",
                  "worst_excursion_max", "worst_excursion_median", "sa_epochs_median", "sa_epochs_mean",
-                 "targets_learned_median", "targets", "cycles_run")
+                 "targets_learned_median", "targets", "longest_wait_max", "longest_wait_median", "cycles_run")
 
 
 def summary_row(c: Setting) -> dict:
@@ -74,7 +74,7 @@ def summary_row(c: Setting) -> dict:
     cycles = d["finished"][done]
     q25, q50, q75 = np.percentile(cycles, [25, 50, 75]) if done.any() else (math.nan,) * 3
     row = {"robots": len(done), "run_seed": c.run_seed}
-    for v in (Verdict.COMPLETED, Verdict.FELL, Verdict.DIVERGED):
+    for v in (Verdict.COMPLETED, Verdict.FELL, Verdict.DIVERGED, Verdict.STALLED):
         s = share([c], v)
         row[f"{v.label}_share"], (row[f"{v.label}_ci_low"], row[f"{v.label}_ci_high"]) = s.value, s.interval
     return {**row, "timeout_share": share([c], Verdict.RUNNING).value, "cycles_to_complete_median": q50,
@@ -83,6 +83,7 @@ def summary_row(c: Setting) -> dict:
             "worst_excursion_median": float(np.median(d["worst_excursion"])),
             "sa_epochs_median": float(np.median(d["sa_epochs"])), "sa_epochs_mean": float(np.mean(d["sa_epochs"])),
             "targets_learned_median": float(np.median(d["targets"])), "targets": int(d["n_targets"]),
+            "longest_wait_max": int(d["longest_wait"].max()), "longest_wait_median": float(np.median(d["longest_wait"])),
             "cycles_run": int(d["cycles_run"])}
 
 
@@ -208,7 +209,7 @@ def claim_lines(cells: list[Setting]) -> list[str]:
         lines.append(
             f"- The {c.config.motion} leg raise {condition} (**{c.label}**): the claim {verdict} at {LEVEL:.0%}: "
             f"{done.text()} complete, {share([c], Verdict.FELL).text()} fell, "
-            f"{share([c], Verdict.DIVERGED).text()} diverged; {outside} of {len(d['status'])} robots' COM left the "
+            f"{share([c], Verdict.DIVERGED).text()} diverged, {share([c], Verdict.STALLED).k} stalled; {outside} of {len(d['status'])} robots' COM left the "
             f"±0.085 m support at some single-support cycle (worst excursion {d['worst_excursion'].max():+.4f} m); "
             f"median SA epochs {np.median(d['sa_epochs']):.0f}"
             + (f"; {share([c], Verdict.RUNNING).k} timed out (raise max_cycles)." if (d["status"] == Verdict.RUNNING).any() else "."))
@@ -217,15 +218,16 @@ def claim_lines(cells: list[Setting]) -> list[str]:
 
 
 def _table(cells: list[Setting], rows: list[dict]) -> list[str]:
-    head = ("| setting | robots | completed (95 % CI) | fell | diverged | timed out | median cycles to complete | "
-            "worst COM excursion (m) | median SA epochs |")
+    head = ("| setting | robots | completed (95 % CI) | fell | diverged | stalled | timed out | "
+            "median cycles to complete | worst COM excursion (m) | median SA epochs | longest wait (cycles) |")
     out = [head, "|" + "---|" * (head.count("|") - 1)]
     for c, r in zip(cells, rows):
         out.append(f"| {c.label} | {r['robots']} | {100 * r['completed_share']:.0f} % "
                    f"({100 * r['completed_ci_low']:.0f}–{100 * r['completed_ci_high']:.0f}) | "
                    f"{100 * r['fell_share']:.0f} % | {100 * r['diverged_share']:.0f} % | "
-                   f"{100 * r['timeout_share']:.0f} % | {r['cycles_to_complete_median']:.0f} | "
-                   f"{r['worst_excursion_max']:+.4f} | {r['sa_epochs_median']:.0f} |")
+                   f"{100 * r['stalled_share']:.0f} % | {100 * r['timeout_share']:.0f} % | "
+                   f"{r['cycles_to_complete_median']:.0f} | {r['worst_excursion_max']:+.4f} | "
+                   f"{r['sa_epochs_median']:.0f} | {r['longest_wait_max']} |")
     return out
 
 
@@ -241,7 +243,7 @@ def report_md(sweep: Sweep, cells: list[Setting], rows: list[dict], cost: tuple[
               f"{seconds:.0f} s of group wall time (compile included): {steps / max(seconds, 1e-9):,.0f} "
               f"robot-steps/s.  A robot completes when it holds the last posture; it falls when its COM leaves the "
               f"support (or the left foot unloads) for too long; it diverges when the physics goes non-finite; it "
-              f"times out at max_cycles.", "", "## The paper's claims", "", *claim_lines(cells), ""]
+              f"stalls when a target stays unlearned for stall_cycles (where set); it times out at max_cycles.", "", "## The paper's claims", "", *claim_lines(cells), ""]
     ps = panels(sweep, cells)
     tilts, masses = axis_values(cells)
     if len(tilts) > 1 or len(masses) > 1:

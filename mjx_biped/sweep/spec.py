@@ -93,7 +93,7 @@ def kind_of(config) -> Kind:
     return next(k for k in KINDS.values() if isinstance(config, k.cls))
 
 SWEEP_KEYS = {"description": str, "claim": str, "task": str, "out": str, "baseline": str, "heatmap": list,
-              "thresholds": list, "group_chains": int, "grid": dict, "setting": list}
+              "thresholds": list, "group_chains": int, "lanes": int, "grid": dict, "setting": list}
 
 
 class SweepError(training.ConfigError):
@@ -116,6 +116,8 @@ class Sweep:
       heatmap: two grid keys, or None.
       thresholds: extra convergence thresholds for REPORT.md.
       group_chains: the most settings × chains packed into one call.
+      lanes: online: robots stepped at once within a group, a finished robot's
+        lane taking the group's next robot (``online.Lanes``); None: all at once.
       description: free text for the report.
       claim: a claim that each setting converges faster than the baseline
         (REPORT.md opens with its verdict).
@@ -133,6 +135,7 @@ class Sweep:
     heatmap: tuple[str, str] | None = None
     thresholds: tuple[float, ...] = ()
     group_chains: int = 64
+    lanes: int | None = None
     description: str = ""
     claim: str = ""
     task: str = "offline"
@@ -348,11 +351,16 @@ def parse(data: dict, source: str = "sweep", text: str = "") -> Sweep:
     group_chains = data.get("group_chains", 64)
     if group_chains < 1:
         raise SweepError(f"{where}group_chains: must be a positive integer, got {group_chains}")
+    lanes = data.get("lanes")
+    if lanes is not None and task != "online":
+        raise SweepError(f"{where}lanes: only online sweeps step robots in lanes (task = \"online\")")
+    if lanes is not None and lanes < 1:
+        raise SweepError(f"{where}lanes: must be a positive integer, got {lanes}")
     return Sweep(source=source, text=text, out=pathlib.Path(data.get("out", f"results/{pathlib.Path(source).stem}")),
                  configs=tuple(configs), labels=tuple(labels), grid=grid, n_grid=n_grid,
                  baseline=None if baseline is None else labels.index(baseline),
                  heatmap=None if heatmap is None else tuple(heatmap), thresholds=thresholds,
-                 group_chains=group_chains, description=data.get("description", ""), claim=data.get("claim", ""),
+                 group_chains=group_chains, lanes=lanes, description=data.get("description", ""), claim=data.get("claim", ""),
                  task=task)
 
 

@@ -52,6 +52,9 @@ class OnlineConfig(JsonConfig):
     ankle_gain: float = param(0.1, group="controller", low=0.0, traced=True, help="Algorithm 5's nudge per cycle as a share of Δc")
     ankle_deadband: float = param(0.1, group="controller", low=0.0, traced=True,
                                   help="Algorithm 5 acts on sensor imbalances above this share of the foot's load")
+    stall_cycles: int = param(0, group="controller", low=0, traced=True,
+                              help="cycles a target may stay unlearned (set-points held while Algorithm 3 "
+                                   "anneals) before the robot is judged stalled; 0 = never, the paper's rule")
     t0: float = like(RunConfig, "t0", 1e-3)
     delta_t: float = like(RunConfig, "delta_t", 0.85, help="cooling factor in (0, 1]")
     temp_var: int = like(RunConfig, "temp_var", 5, help="SA epochs between coolings")
@@ -113,7 +116,7 @@ class OnlineConfig(JsonConfig):
             sa=sa_settings(self, self.t0, None, self.delta_e),
             delta_c=jnp.float32(self.delta_c), max_epochs=jnp.int32(self.max_epochs),
             ankle_gain=jnp.float32(self.ankle_gain), ankle_deadband=jnp.float32(self.ankle_deadband),
-            perturbation=perturbation.make(0.0, 0.0), motion=jnp.zeros(()))
+            stall_cycles=jnp.int32(self.stall_cycles), perturbation=perturbation.make(0.0, 0.0), motion=jnp.zeros(()))
         batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), one)
         # The first stable position is searched with the paper's Δc whatever --delta-c is: the search is dynamic
         # (motion.first_stable_position) and a faster lean outruns the COM (Δc = 5e-3 leans 0.40 rad instead

@@ -55,6 +55,8 @@ class Robot(NamedTuple):
     outside: jax.Array  # consecutive cycles with the COM outside the support
     unsupported: jax.Array  # consecutive cycles with the left foot unloaded
     settled: jax.Array  # consecutive cycles at the final posture
+    waiting: jax.Array  # consecutive cycles the current target has stayed unlearned
+    longest_wait: jax.Array  # the most cycles any of its targets took to learn (or has waited so far)
     worst_excursion: jax.Array  # max over single-support cycles of max(|x|,|y|) − 0.085 (m)
     buffer: Buffer
 
@@ -198,7 +200,7 @@ class Env:
             data=d, chain=None, command=command, balance=jnp.zeros(2, jnp.float32),
             accepted=command[task.NET_JOINT], target=zero,
             learned=jnp.bool_(False), error=jnp.float32(jnp.inf), cycle=zero, status=jnp.int32(Verdict.RUNNING),
-            finished=jnp.int32(-1), outside=zero, unsupported=zero, settled=zero,
+            finished=jnp.int32(-1), outside=zero, unsupported=zero, settled=zero, waiting=zero, longest_wait=zero,
             worst_excursion=jnp.float32(-model.SUPPORT_HALF_SIZE),
             buffer=Buffer(x=jnp.zeros((c.buffer_size, N_INPUTS), jnp.float32),
                           y=jnp.zeros((c.buffer_size, len(task.NET_JOINTS)), jnp.float32), count=zero))
@@ -247,7 +249,9 @@ class Env:
         # Physics.
         d, finite = self.physics.step(robot.data, self.ctrl(command), settings.perturbation)
         settled = jnp.where(reached & ~advance, robot.settled + 1, 0)  # at the last target
-        status = task.verdict(finite, sensed.fall.fell, settled, c.settle)
+        waited = jnp.where(sensed.pending, robot.waiting + 1, 0)  # this cycle included
+        waiting = jnp.where(learned_now, 0, waited)
+        status = task.verdict(finite, sensed.fall.fell, settled, c.settle, waiting, settings.stall_cycles)
         cycle = robot.cycle + 1
         chain = learned.chain
         new = Robot(
@@ -256,7 +260,8 @@ class Env:
             target=robot.target + advance.astype(jnp.int32), learned=is_learned & ~advance,
             error=jnp.where(learned_now, chain.energy, robot.error), cycle=cycle, status=status,
             finished=jnp.where(status != Verdict.RUNNING, cycle, -1), outside=sensed.fall.outside,
-            unsupported=sensed.fall.unsupported, settled=settled, worst_excursion=sensed.worst, buffer=None)
+            unsupported=sensed.fall.unsupported, settled=settled, waiting=waiting,
+            longest_wait=jnp.maximum(robot.longest_wait, waited), worst_excursion=sensed.worst, buffer=None)
         # Freeze a robot that no longer runs; the buffer is left out of the select (it is
         # written in place above, only while running), which would copy it every cycle.
         frozen = jax.tree.map(lambda a, b_: jnp.where(running, a, b_), new, robot._replace(buffer=None))

@@ -35,7 +35,10 @@ COM lies outside the support polygon (the left sole's square, or the box around
 both soles while the right foot is loaded).  It *completes* once the last
 target is learned and every set-point has reached its accepted output, and it
 then stands for ``settle`` cycles.  A robot whose physics goes non-finite is
-*diverged*.
+*diverged*.  With ``Settings.stall_cycles`` > 0, a robot whose current target
+stays unlearned that many cycles (its set-points held while Algorithm 3
+anneals) has *stalled*: the paper anneals until the error is under Δe, however
+long that takes, so 0 (never) is the paper's rule.
 """
 
 from __future__ import annotations
@@ -120,6 +123,8 @@ class Settings(NamedTuple):
       ankle_gain: Algorithm 5's nudge per cycle, as a share of Δc.
       ankle_deadband: Algorithm 5 leaves an ankle alone while the foot's centre
         of pressure is within this share of the half-foot from its centre.
+      stall_cycles: cycles a target may stay unlearned before the robot has
+        stalled (a verdict); 0: never.
       perturbation: floor tilt and added mass.
       motion: ``[N, 20]`` the target postures (``motion.py``); N is a static shape.
     """
@@ -129,6 +134,7 @@ class Settings(NamedTuple):
     max_epochs: jax.Array
     ankle_gain: jax.Array
     ankle_deadband: jax.Array
+    stall_cycles: jax.Array
     perturbation: Perturbation
     motion: jax.Array
 
@@ -361,7 +367,11 @@ def support(obs: Observation, right_loaded: jax.Array, outside: jax.Array, unsup
     return Support(fell=fell, outside=n_outside, unsupported=n_unsupported)
 
 
-def verdict(finite: jax.Array, fell: jax.Array, settled: jax.Array, settle: int) -> jax.Array:
-    """The status after a cycle: diverged (non-finite physics), fell, completed (settled), else running."""
-    return jnp.select([~finite, fell, settled >= settle],
-                      [Verdict.DIVERGED, Verdict.FELL, Verdict.COMPLETED], Verdict.RUNNING).astype(jnp.int32)
+def verdict(finite: jax.Array, fell: jax.Array, settled: jax.Array, settle: int, waiting: jax.Array,
+            stall_cycles: jax.Array) -> jax.Array:
+    """The status after a cycle: diverged (non-finite physics), fell, completed (settled), stalled (the
+    current target unlearned for ``stall_cycles`` > 0 cycles), else running."""
+    stalled = (stall_cycles > 0) & (waiting >= stall_cycles)
+    return jnp.select([~finite, fell, settled >= settle, stalled],
+                      [Verdict.DIVERGED, Verdict.FELL, Verdict.COMPLETED, Verdict.STALLED],
+                      Verdict.RUNNING).astype(jnp.int32)

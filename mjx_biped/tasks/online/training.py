@@ -174,7 +174,7 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
 
 
 SUMMARY_FIELDS = ("robot", "group", "status", "cycles", "sim_seconds", "sa_epochs", "worst_excursion",
-                  "targets_learned", "buffer_pairs", "worse_acceptance")
+                  "targets_learned", "longest_wait", "buffer_pairs", "worse_acceptance")
 
 
 def read_records(run_dir: str | pathlib.Path) -> dict[str, np.ndarray]:
@@ -183,7 +183,7 @@ def read_records(run_dir: str | pathlib.Path) -> dict[str, np.ndarray]:
 
 
 def closing_table(config: OnlineConfig, robots: env.Robot, cycles: int) -> list[dict]:
-    """Per group: completed %, fell %, diverged %, timed out %, median cycles to finish, worst excursion."""
+    """Per group: completed %, fell %, diverged %, stalled %, timed out %, median cycles to finish, worst excursion."""
     status = np.asarray(robots.status)
     finished = np.asarray(robots.finished)
     worst = np.asarray(robots.worst_excursion)
@@ -195,6 +195,7 @@ def closing_table(config: OnlineConfig, robots: env.Robot, cycles: int) -> list[
             "group": name, "robots": len(st),
             "completed_pct": 100.0 * done.mean(), "fell_pct": 100.0 * (st == task.Verdict.FELL).mean(),
             "diverged_pct": 100.0 * (st == task.Verdict.DIVERGED).mean(),
+            "stalled_pct": 100.0 * (st == task.Verdict.STALLED).mean(),
             "timeout_pct": 100.0 * (st == task.Verdict.RUNNING).mean(),
             "median_cycles": float(np.median(finished[sl][done])) if done.any() else float("nan"),
             "worst_excursion_m": float(worst[sl].max()),
@@ -225,7 +226,7 @@ def finish(run_dir: pathlib.Path, config: OnlineConfig, robots: env.Robot, setti
         ran = r.finished[i] if r.finished[i] >= 0 else cycles
         rows.append([i, name, task.Verdict(r.status[i]).label, int(ran), f"{ran * DT:.3f}",
                      int(r.chain.epoch[i]), f"{r.worst_excursion[i]:.5f}",
-                     int(r.target[i]) + int(r.learned[i]), int(min(r.buffer.count[i], r.buffer.x.shape[1])),
+                     int(r.target[i]) + int(r.learned[i]), int(r.longest_wait[i]), int(min(r.buffer.count[i], r.buffer.x.shape[1])),
                      f"{sa.acceptance_rate(r.chain.worse_accepted[i], r.chain.worse[i]):.3f}"])
     table = closing_table(config, robots, cycles)
     rundir.write_csv(run_dir / "groups.csv", list(table[0]), [list(t.values()) for t in table])
@@ -244,11 +245,12 @@ def finish(run_dir: pathlib.Path, config: OnlineConfig, robots: env.Robot, setti
 
 
 def format_table(table: list[dict]) -> str:
-    head = f"{'group':<16}{'robots':>7}{'completed':>11}{'fell':>7}{'diverged':>10}{'timeout':>9}" \
+    head = f"{'group':<16}{'robots':>7}{'completed':>11}{'fell':>7}{'diverged':>10}{'stalled':>9}{'timeout':>9}" \
            f"{'median cycles':>15}{'worst COM excursion':>21}"
     rows = [head, "-" * len(head)]
     for t in table:
         rows.append(f"{t['group']:<16}{t['robots']:>7}{t['completed_pct']:>10.0f}%{t['fell_pct']:>6.0f}%"
-                    f"{t['diverged_pct']:>9.0f}%{t['timeout_pct']:>8.0f}%{t['median_cycles']:>15.0f}"
+                    f"{t['diverged_pct']:>9.0f}%{t['stalled_pct']:>8.0f}%{t['timeout_pct']:>8.0f}%"
+                    f"{t['median_cycles']:>15.0f}"
                     f"{t['worst_excursion_m']:>+19.4f} m")
     return "\n".join(rows)

@@ -12,8 +12,9 @@ class Verdict(enum.IntEnum):
     COMPLETED = 1
     FELL = 2
     DIVERGED = 3
+    STALLED = 4  # a target stayed unlearned for ``stall_cycles`` (``OnlineConfig``)
 
     @property
     def label(self) -> str:
-        """As tables write it: ``running``, ``completed``, ``fell``, ``diverged``."""
+        """As tables write it: ``running``, ``completed``, ``fell``, ``diverged``, ``stalled``."""
         return self.name.lower()
