@@ -159,9 +159,11 @@ def test_shipped_online_sweep_files():
     envelope, paper = sweep.load("sweeps/envelope.toml"), sweep.load("sweeps/paper_online.toml")
     assert envelope.task == paper.task == "online"
     assert all(c.physics == "native" for c in (*envelope.configs, *paper.configs))
-    tilts = sorted({c.tilt_deg for c in envelope.configs})
-    masses = sorted({c.added_mass for c in envelope.configs})
+    grid = dict(envelope.grid)  # dense where tilt and mass interact; the flat-floor mass axis on to 32 kg
+    tilts, masses = grid["tilt_deg"], grid["added_mass"]
     assert tilts[0] == 0 and max(np.diff(tilts)) <= 0.5 and masses[0] == 0 and max(np.diff(masses)) <= 1
+    assert max(c.added_mass for c in envelope.configs if c.tilt_deg == 0) == 32
+    assert all(c.stall_cycles == 1000 for c in envelope.configs) and envelope.lanes
     assert {c.motion for c in envelope.configs} == {c.motion for c in paper.configs} == {"frontal", "sagittal"}
     assert min(c.chains for c in envelope.configs) >= 16 and min(c.chains for c in paper.configs) >= 64
     conditions = {(c.motion, c.tilt_deg, c.added_mass) for c in paper.configs}

@@ -99,6 +99,9 @@ class Panel(NamedTuple):
     def at(self, tilt: float, mass: float) -> list[Setting]:
         return [c for c in self.cells if (c.config.tilt_deg, c.config.added_mass) == (tilt, mass)]
 
+    def at_mass(self, mass: float) -> list[Setting]:
+        return [c for c in self.cells if c.config.added_mass == mass]
+
     def completed(self, tilt: float, mass: float) -> float:
         cells = self.at(tilt, mass)
         return share(cells, Verdict.COMPLETED).value if cells else math.nan
@@ -119,10 +122,10 @@ def axis_values(cells: list[Setting]) -> tuple[list[float], list[float]]:
     return (sorted({c.config.tilt_deg for c in cells}), sorted({c.config.added_mass for c in cells}))
 
 
-def _edge(panel: Panel, values: list[float], along: str) -> tuple[float | None, float | None]:
-    """Along one axis (the other at 0): the largest value up to which every cell has ≥ LEVEL completed, and the
-    first value where fewer than HALF complete (None: none)."""
-    point = (lambda v: (v, 0.0)) if along == "tilt_deg" else (lambda v: (0.0, v))
+def _edge(panel: Panel, values: list[float], along: str, other: float = 0.0) -> tuple[float | None, float | None]:
+    """Along one axis (the other at ``other``): the largest value up to which every cell has ≥ LEVEL completed,
+    and the first value where fewer than HALF complete (None: none)."""
+    point = (lambda v: (v, other)) if along == "tilt_deg" else (lambda v: (other, v))
     shares = [(v, panel.completed(*point(v))) for v in values if panel.at(*point(v))]
     if not shares:
         return None, None
@@ -149,6 +152,12 @@ def envelope_lines(panel: Panel, tilts: list[float], masses: list[float]) -> lis
                       f"the grid (to {values[-1]:g}{unit}) never reaches a condition where fewer than {HALF:.0%} "
                       f"complete: extend it")
         lines.append(f"- **{panel.name}**, {what}: ≥ {LEVEL:.0%} complete {held_text}; {broke_text}.")
+    rows = [(m, _edge(panel, tilts, "tilt_deg", m)) for m in masses[1:]]
+    rows = [f"{m:g} kg: {'none' if held is None else f'to {held:g}°'}, < {HALF:.0%} from "
+            f"{'beyond the grid' if broke is None else f'{broke:g}°'}"
+            for m, (held, broke) in rows if len(panel.at_mass(m)) > 1]
+    if rows:
+        lines.append(f"- **{panel.name}**, tilt with the added mass (≥ {LEVEL:.0%} complete): {'; '.join(rows)}.")
     inside = [c for c in panel.cells if share([c], Verdict.COMPLETED).value >= LEVEL]
     if inside:
         widest = max(inside, key=lambda c: (c.config.tilt_deg + c.config.added_mass, c.config.added_mass))

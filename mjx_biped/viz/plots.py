@@ -229,10 +229,10 @@ def envelope(panels: list[tuple[str, np.ndarray]], tilts: list[float], masses: l
         for (i, j), v in np.ndenumerate(share):
             if np.isfinite(v):
                 ax.text(j, i, f"{100 * v:.0f}", ha="center", va="center", fontsize="x-small")
-        if min(share.shape) > 1 and np.isfinite(share).all():
+        if min(share.shape) > 1 and np.isfinite(share).sum() > 3:
             with warnings.catch_warnings():  # a grid that never crosses the level draws no contour
                 warnings.simplefilter("ignore")
-                ax.contour(share, levels=[level], colors="k", linewidths=2)
+                ax.contour(np.ma.masked_invalid(share), levels=[level], colors="k", linewidths=2)
         ax.set_xticks(range(len(tilts)), [f"{v:g}" for v in tilts])
         ax.set_yticks(range(len(masses)), [f"{v:g}" for v in masses])
         ax.set_xlabel("floor tilt (deg)")
