@@ -240,3 +240,14 @@ def test_lanes_is_an_online_sweep_key(capsys, tmp_path):
     path.write_text(f'out = "{tmp_path / "out"}"\nlanes = 4\nchains = 4\nepochs = 10\n[grid]\nt0 = [1.0]\n')
     assert sweep_cli.main([str(path), "--no-progress"]) == 2
     assert "lanes: only online sweeps" in capsys.readouterr().err and not (tmp_path / "out").exists()
+
+
+def test_report_gives_the_tilt_edge_at_each_added_mass():
+    sw = sweep.parse({"physics": "native", "chains": 10, "grid": {"added_mass": [0.0, 2.0], "tilt_deg": [0.0, 1.0, 2.0]}})
+    completed = {(0.0, 0.0): 10, (0.0, 1.0): 10, (0.0, 2.0): 9, (2.0, 0.0): 10, (2.0, 1.0): 10, (2.0, 2.0): 2}
+    cells = [Setting(index=i, label=label, config=c, run_seed=0,
+                     data={"status": np.array([1] * (k := completed[c.added_mass, c.tilt_deg]) + [4] * (10 - k))})
+             for i, (label, c) in enumerate(zip(sw.labels, sw.configs))]
+    lines = online_report.envelope_lines(online_report.panels(sw, cells)[0], [0.0, 1.0, 2.0], [0.0, 2.0])
+    assert "tilt (no added mass): ≥ 90% complete up to 2°; the grid (to 2°) never reaches" in lines[0]
+    assert "tilt with the added mass (≥ 90% complete): 2 kg: to 1°, < 50% from 2°." in lines[2]
