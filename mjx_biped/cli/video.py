@@ -24,7 +24,7 @@ def parser() -> argparse.ArgumentParser:
         description="Render one robot of an online run (its trajectory.npz) to an .mp4 or .gif, headless: "
                     "MuJoCo's renderer with OSMesa (MUJOCO_GL=osmesa, the default here; Debian's libosmesa6) "
                     "or EGL (MUJOCO_GL=egl). The camera stands in front of the robot and follows it; the video "
-                    "stops at the robot's verdict (completed, fell, diverged) and holds it 1 s. 'make video' installs what this needs.",
+                    "stops at the robot's verdict (completed, fell, diverged, stalled) and holds it 1 s. 'make video' installs what this needs.",
         epilog="Bad input prints one line and exits with code 2.")
     p.add_argument("run_dir", type=pathlib.Path, metavar="RUN_DIR", help="online run directory with trajectory.npz")
     p.add_argument("--robot", type=int, default=0, help="robot index, as in summary.csv (default 0)")
