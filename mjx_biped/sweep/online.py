@@ -5,8 +5,8 @@ carry its floor tilt *and* its added mass.  A group's cells differ only in
 traced fields (tilt, mass, Δc, Δe, T0 and the schedule, the ankle rule's gain
 and dead band, the SA epoch cap, …: ``task.Settings`` is per robot), so their
 robots run side by side as one batch of the environment (``env.make``), in the
-one run loop (``runs.loop``), until every robot has a verdict or the group
-reaches ``max_cycles``.  Each cell's robots are those of an online run of that
+one run loop (``runs.loop``), until every robot has a verdict or has run
+``max_cycles``: all at once, or ``lanes`` at a time (``Lanes``).  Each cell's robots are those of an online run of that
 config alone with seed ``run_seed`` (``training.init_robots``).  With several
 processes (``engine.distributed``) a group's robots are sharded over all of them.
 """
