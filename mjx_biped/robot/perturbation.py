@@ -24,15 +24,17 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from mjx_biped.robot.model import LOAD_SITE, LOADED_BODY, MODEL_PATH, SPHERE_RADIUS
+
+if TYPE_CHECKING:  # MJX is imported where it runs (~0.7 s): native runs never load it
+    from mujoco import mjx
 
 # Paper: a 0.1 m sphere of the body's density (1000 kg/m^3): 4.189 kg.
 PAPER_ADDED_MASS = float(4.0 / 3.0 * np.pi * SPHERE_RADIUS ** 3 * 1000.0)

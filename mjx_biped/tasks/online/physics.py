@@ -38,7 +38,6 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from mjx_biped.robot import model, native, native_ffi
 from mjx_biped.robot.perturbation import Overrides, Perturbation, gravity
@@ -94,6 +93,8 @@ def _keep_finite(new, old, finite: jax.Array):
 
 def make_mjx(m: mujoco.MjModel) -> Physics:
     """MJX (``impl="jax"``) on the model with each robot's overrides."""
+    from mujoco import mjx  # here, not at the top: a native run never loads MJX (~0.7 s of imports)
+
     # On this process's device: MJX's default, jax.devices()[0], is process 0's in a cluster (engine.distributed).
     mx, overrides = mjx.put_model(m, device=jax.local_devices()[0], impl="jax"), Overrides.of(m)
 
