@@ -100,8 +100,9 @@ def online_figures(records: dict[str, np.ndarray], names: list[str], out_dir: st
     joint = model.JOINT_NAMES.index(NET_JOINTS[j])
     square = np.vstack([kinematics.support_polygon(), kinematics.support_polygon()[:1]])
 
+    # Fixed margins: a layout engine (constrained_layout) measures every text twice, ~half of the figures' time.
     fig, axes = plt.subplots(1, len(groups), figsize=(4.2 * len(groups), 4.2), squeeze=False,
-                             constrained_layout=True)
+                             gridspec_kw=dict(left=0.35 / len(groups), right=0.98, bottom=0.12, top=0.86, wspace=0.25))
     for ax, (name, idx) in zip(axes[0], groups.items()):
         ax.plot(square[:, 1], square[:, 0], "k--", lw=1, label="support limit ±0.085 m")
         for i in idx:
@@ -123,7 +124,8 @@ def online_figures(records: dict[str, np.ndarray], names: list[str], out_dir: st
                         ("set-point", records["command"][:, i, joint], "C1--"),
                         ("joint position", records["joints"][:, i, joint], "C2-")])):
         fig, axes = plt.subplots(len(groups), 1, figsize=(7, 2.6 * len(groups)), squeeze=False, sharex=True,
-                                 constrained_layout=True)
+                                 gridspec_kw=dict(left=0.1, right=0.98, bottom=0.25 / len(groups),
+                                                  top=1 - 0.3 / len(groups), hspace=0.3))
         for ax, (name, idx) in zip(axes[:, 0], groups.items()):
             for label, y, style in series(idx[0]):
                 ax.plot(t[:, idx[0]], y, style, lw=1.2, label=label)

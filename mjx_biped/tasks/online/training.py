@@ -22,6 +22,7 @@ the checkpoints together.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import pathlib
 import time
 from typing import Callable, NamedTuple
@@ -50,22 +51,44 @@ class Result(NamedTuple):
     finished: bool = False  # a resume found the run finished: nothing was run or written
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def robot_keys(seed: int, n: int) -> jax.Array:
+    """The robots' keys ``[n]`` (``chain_keys`` of one setting), as one program: op by op they compile ~10."""
+    return chain_keys(seed, 1, n)[0]
+
+
 def init_robots(config: OnlineConfig, online: env.Online, settings: task.Settings) -> env.Robot:
-    keys = chain_keys(config.seed, 1, settings.delta_c.shape[0])[0]
-    return online.init(keys, settings)
+    return online.init(robot_keys(config.seed, settings.delta_c.shape[0]), settings)
+
+
+def batch_settings(config: OnlineConfig) -> task.Settings:
+    """``config.settings()`` as one compiled program (op by op it compiles ~20), on the host: the loop's first
+    placement then slices NumPy arrays onto the devices instead of compiling a reshard for each leaf."""
+    return distributed.host(jax.jit(config.settings)())
+
+
+def abstract_batch(config: OnlineConfig, online: env.Online) -> tuple[env.Robot, task.Settings]:
+    """The shapes of the robots and their settings ``[R, ...]``, with nothing allocated or compiled.
+
+    The settings' shapes come from one robot per group; the robots' from
+    tracing ``online.init`` on the whole batch, the trace that its call reuses.
+    """
+    one = jax.eval_shape(dataclasses.replace(config, chains=1).settings)  # [groups, ...]
+    n = config.chains * len(config.groups())
+    settings = jax.tree.map(lambda x: jax.ShapeDtypeStruct((n, *x.shape[1:]), x.dtype), one)
+    return jax.eval_shape(online.init, robot_keys(config.seed, n), settings), settings
 
 
 def robot_bytes(config: OnlineConfig, online: env.Online) -> float:
     """Bytes of one robot's state and settings (shapes only: nothing is allocated)."""
     one = dataclasses.replace(config, chains=1)
-    settings = one.settings()
-    return resources.nbytes((jax.eval_shape(lambda: init_robots(one, online, settings)), settings)) / len(one.groups())
+    return resources.nbytes(abstract_batch(one, online)) / len(one.groups())
 
 
 def _check_memory(config: OnlineConfig, online: env.Online) -> None:
-    """Refuses a batch that cannot fit (``robot_bytes`` times the robots)."""
+    """Refuses a batch that cannot fit (its robots and settings, ``abstract_batch``)."""
     robots = config.chains * len(config.groups())
-    resources.check(robot_bytes(config, online) * robots, f"{robots:,} robots", "use fewer --chains")
+    resources.check(resources.nbytes(abstract_batch(config, online)), f"{robots:,} robots", "use fewer --chains")
 
 
 def run_directory(run_dir: str | pathlib.Path) -> rundir.RunDir:
@@ -130,7 +153,7 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
                               f"(the physics state differs)")
     online = env.make(config.controller)
     _check_memory(config, online)
-    settings = config.settings()
+    settings = batch_settings(config)
     if resume:
         robots, cycle = restore(rd.path, config, online, settings)
         if (cycle >= config.max_cycles or decided(robots)) and rd.summarised():
@@ -144,6 +167,7 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
         if params is not None:
             chain = robots.chain._replace(params=jnp.broadcast_to(params, robots.chain.params.shape))
             robots = robots._replace(chain=chain)
+        robots = distributed.host(robots)  # on the host, as the settings are (``batch_settings``)
     records, = rd.logs
     n_targets = int(settings.motion.shape[1])
 
