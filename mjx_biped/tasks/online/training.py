@@ -21,6 +21,7 @@ the checkpoints together.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import pathlib
@@ -260,10 +261,14 @@ def finish(run_dir: pathlib.Path, config: OnlineConfig, robots: env.Robot, setti
     records = read_records(run_dir)
     if records:
         state = physics.decode(config.physics, records.pop("restart"))
-        rundir.atomic_write(run_dir / "trajectory.npz", lambda tmp: np.savez_compressed(
-            tmp, format=formats.tag("trajectory"), group=np.array(names), dt=DT, physics=config.physics,
-            **records, **state, motion=np.asarray(settings.motion), **NAMES))
-        plots.online_figures(records, names, run_dir, delta_c=config.delta_c)
+        # The figures are drawn on a thread of their own while zlib, which lets go of the GIL, compresses
+        # trajectory.npz: the two overlap on two cores.
+        with concurrent.futures.ThreadPoolExecutor(1) as pool:
+            figures = pool.submit(plots.online_figures, records, names, run_dir, delta_c=config.delta_c)
+            rundir.atomic_write(run_dir / "trajectory.npz", lambda tmp: np.savez_compressed(
+                tmp, format=formats.tag("trajectory"), group=np.array(names), dt=DT, physics=config.physics,
+                **records, **state, motion=np.asarray(settings.motion), **NAMES))
+        figures.result()
     rundir.write_csv(run_dir / "summary.csv", SUMMARY_FIELDS, rows)  # last: it marks a finished run
     return table
 
