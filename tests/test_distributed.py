@@ -166,23 +166,26 @@ def test_launcher_bad_input_is_one_line():
 
 
 @pytest.mark.timeout(3 * TIMEOUT_S)
-def test_a_two_group_sweep_over_two_processes_resumes_and_equals_one_process(tmp_path):
-    """Each group sharded over both processes: stopped after its first group and resumed by 2 processes,
-    the sweep's tables equal a 1-process sweep's, and the finished group is not recomputed."""
-    def make(name):  # 3 settings, 2 per group; the same sweep name (it heads REPORT.md) in two folders
+def test_a_sweep_over_two_processes_resumes_and_equals_one_process(tmp_path):
+    """3 groups over 2 processes: stopped after 2 (dealt one to each process, each saving its own) and resumed
+    (the last group sharded over both), the sweep's tables equal a 1-process sweep's; nothing is recomputed."""
+    def make(name):  # 5 settings, 2 per group; the same sweep name (it heads REPORT.md) in two folders
         (tmp_path / name).mkdir()
-        return tiny_file(tmp_path / name, "tiny", t0="[0.001, 1.0]", delta_epoch="[0]"), tmp_path / name / "tiny"
+        return (tiny_file(tmp_path / name, "tiny", t0="[0.001, 0.1, 1.0, 1000.0]", delta_epoch="[0]"),
+                tmp_path / name / "tiny")
 
     one, one_out = make("one")
     assert sweep_cli.main([str(one), "--no-progress"]) == 0
     two, two_out = make("two")
-    first = launch(two, "--no-progress", "--max-groups", 1, command="sweep")
+    first = launch(two, "--no-progress", "--max-groups", 2, command="sweep")
     assert first.returncode == 0, first.stderr[-2000:]
-    done, = (two_out / "groups").iterdir()
-    before = done.read_bytes()
+    assert "3 to run (1+1 dealt to the 2 processes, 0 sharded over all)" in first.stdout
+    done = sorted((two_out / "groups").iterdir())
+    before = [f.read_bytes() for f in done]
     second = launch(two, "--no-progress", command="sweep")
     assert second.returncode == 0, second.stderr[-2000:]
-    assert "1 done, 1 to run" in second.stdout and done.read_bytes() == before
+    assert "2 done, 1 to run (0+0 dealt to the 2 processes, 1 sharded over all)" in second.stdout
+    assert [f.read_bytes() for f in done] == before
     for name in ("summary.csv", "REPORT.md"):
         assert (two_out / name).read_text() == (one_out / name).read_text(), name
 

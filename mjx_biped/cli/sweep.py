@@ -38,6 +38,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--plan", action="store_true", help="print the settings and groups, run nothing")
     p.add_argument("--max-groups", type=int, default=None, help="stop after computing this many groups")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--shard-groups", action="store_true",
+                   help="several processes: shard every group over all of them, one group after another (default: "
+                        "deal the groups to the processes, each computing its own alone; fewer groups left than "
+                        "processes are sharded); the results are the same")
     add_cluster_arguments(p)
     return p
 
@@ -79,14 +83,9 @@ def main(argv: list[str] | None = None) -> int:
         join_cluster(ns, PROG)
         compilation.use_cache()
         main_process = distributed.is_main()
-        distributed.check_same(f"{sweep.text}\n{sweep.out}\n{ns.max_groups}", "sweeps")
-        for g in plan(sweep):  # the batch sharded over the processes: chains (offline), robots (online)
-            if sweep.task == "online":
-                distributed.check_divides(g.slots * g.static.chains, f"group {g.id}'s robot count (settings × chains)")
-            else:
-                distributed.check_divides(g.static.chains, f"group {g.id}'s chains")
+        distributed.check_same(f"{sweep.text}\n{sweep.out}\n{ns.max_groups}\n{ns.shard_groups}", "sweeps")
         outcome = run(sweep, progress=not ns.no_progress and main_process, max_groups=ns.max_groups,
-                      log=print if main_process else lambda s: None)
+                      log=print if main_process else lambda s: None, spread=not ns.shard_groups)
     except (training.ConfigError, distributed.DistributedError) as err:
         print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2

@@ -7,6 +7,8 @@ mesh.  Nothing crosses processes inside a compiled chunk: a chain's program
 runs on the device that holds it.  Between chunks the telemetry is all-gathered
 (``host``) so that process 0 can write metrics; checkpoints are saved and read
 by every process together (orbax).  On a CPU the processes talk over gloo.
+Within ``alone`` a process is a cluster of one (a sweep group it computes by
+itself): its batches stay on its own devices and it writes what it computes.
 
 A process that cannot join (no coordinator within the timeout, an id outside
 [0, N)), configs that differ between processes and errors one process sees
@@ -16,6 +18,7 @@ before the run (``agree``) end every process with one line and exit code 2.
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import functools
 import hashlib
 import os
@@ -29,6 +32,7 @@ import numpy as np
 
 EXIT_CODE = 2  # bad input, as everywhere
 MESSAGE_BYTES = 512  # the longest error line ``agree`` passes between processes
+_ALONE = contextvars.ContextVar("alone", default=False)  # inside ``alone``
 
 
 class DistributedError(ValueError):
@@ -129,17 +133,47 @@ def fail_fast(main: Callable[..., int]) -> Callable[..., int]:
 
 
 def process_count() -> int:
-    """The processes in the cluster (1 without one; asking does not start JAX's backends)."""
+    """The processes computing together: those of the cluster, 1 without one or inside ``alone`` (asking
+    does not start JAX's backends)."""
     import jax
 
-    return jax.process_count() if jax.distributed.is_initialized() else 1
+    return jax.process_count() if jax.distributed.is_initialized() and not _ALONE.get() else 1
+
+
+def process_index() -> int:
+    """This process's index in the cluster (0 without one)."""
+    import jax
+
+    return jax.process_index() if jax.distributed.is_initialized() else 0
 
 
 def is_main() -> bool:
-    """Whether this is process 0, the one that writes the run directory and prints."""
+    """Whether this process writes (the run directory, a sweep group) and prints: process 0, or any inside
+    ``alone``."""
     import jax
 
-    return not jax.distributed.is_initialized() or jax.process_index() == 0
+    return process_count() == 1 or jax.process_index() == 0
+
+
+@contextlib.contextmanager
+def alone() -> Iterator[None]:
+    """Within, this process computes by itself, as a cluster of one: the batch runner shards over its own
+    devices only, ``host``, ``agree`` and the others exchange nothing, and it writes its files itself
+    (``is_main``).  For work that one process owns (a sweep's group, ``sweep.execute``)."""
+    token = _ALONE.set(True)
+    try:
+        yield
+    finally:
+        _ALONE.reset(token)
+
+
+def barrier(name: str) -> None:
+    """Waits until every process of the cluster has reached ``barrier(name)`` (one all-gather; nothing for
+    one process)."""
+    from jax.experimental import multihost_utils
+
+    if process_count() > 1:
+        multihost_utils.sync_global_devices(name)
 
 
 def _allgather(x: np.ndarray) -> np.ndarray:

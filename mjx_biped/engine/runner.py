@@ -7,7 +7,7 @@ A per-block function ``block_fn(state, inputs, n) -> (state, outputs)`` runs
 ``jax.shard_map`` (the most devices that divide the batch, so a prime count runs
 on one; with several processes, ``engine.distributed``, one global mesh over
 every process's devices, all of them, and the outputs come back whole to every
-process) and, where a device's share is a multiple of ``block`` and larger, runs
+process; inside ``distributed.alone``, this process's devices only) and, where a device's share is a multiple of ``block`` and larger, runs
 it in blocks of ``block`` one after another (``lax.map``), each block through
 all ``n`` steps, so its working set stays in cache.  The layouts in use:
 
@@ -39,14 +39,14 @@ BlockFn = Callable[[Any, Any, int], tuple[Any, Any]]
 
 def batch_devices() -> list:
     """The devices a batch is sharded over: the local ones, or with several processes every process's."""
-    return jax.devices() if jax.process_count() > 1 else jax.local_devices()
+    return jax.devices() if distributed.process_count() > 1 else jax.local_devices()
 
 
 def device_count_for(n: int, devices=None) -> int:
     """How many devices share a batch of ``n``: the most that divide it evenly (with several processes,
     all of them: ``distributed.check_divides`` refuses a batch they do not divide)."""
     count = len(batch_devices() if devices is None else devices)
-    if jax.process_count() > 1:
+    if distributed.process_count() > 1:
         return count
     return max(d for d in range(1, count + 1) if n % d == 0)
 
@@ -88,11 +88,11 @@ def make_batch(block_fn: BlockFn, axis: int = 0, inputs_axis: int | None = None,
       check_vma: ``jax.shard_map``'s check; off where a leaf no member changes
         comes out (nothing here communicates across devices).
 
-    One compilation per ``n`` and device count; the inputs are placed as the
-    program expects them, so a call never recompiles for their placement.
+    One compilation per ``n`` and mesh; the inputs are placed as the program
+    expects them, so a call never recompiles for their placement.  The devices
+    are looked up at each call (``batch_devices``), so one batch runs inside and
+    outside ``distributed.alone``.
     """
-    devices = batch_devices()[:max_devices]
-    several = jax.process_count() > 1
     out_axis = axis + 1
 
     def run_local(state, inputs, n):
@@ -112,19 +112,23 @@ def make_batch(block_fn: BlockFn, axis: int = 0, inputs_axis: int | None = None,
         return jax.sharding.PartitionSpec() if a is None else jax.sharding.PartitionSpec(*[None] * a, AXIS)
 
     @functools.cache
-    def mesh_for(n_devices: int) -> jax.sharding.Mesh:
-        return jax.sharding.Mesh(np.array(devices[:n_devices]), (AXIS,))
+    def mesh_for(devices: tuple) -> jax.sharding.Mesh:
+        return jax.sharding.Mesh(np.array(devices), (AXIS,))
+
+    def mesh_of(state) -> jax.sharding.Mesh:
+        devices = batch_devices()[:max_devices]
+        return mesh_for(tuple(devices[:device_count_for(_size(state, axis), devices)]))
 
     @functools.cache
-    def compiled(n: int, n_devices: int):
-        return jax.jit(jax.shard_map(functools.partial(run_local, n=n), mesh=mesh_for(n_devices), check_vma=check_vma,
+    def compiled(n: int, mesh: jax.sharding.Mesh):
+        return jax.jit(jax.shard_map(functools.partial(run_local, n=n), mesh=mesh, check_vma=check_vma,
                                      in_specs=(spec(axis), spec(inputs_axis)), out_specs=(spec(axis), spec(out_axis))))
 
     placed = {}  # the last inputs placed, by mesh: (inputs, placed inputs)
 
     def place(state, inputs):
-        mesh = mesh_for(device_count_for(_size(state, axis), devices))
-        put = distributed.place if several else jax.device_put
+        mesh = mesh_of(state)
+        put = distributed.place if distributed.process_count() > 1 else jax.device_put
         # The same inputs chunk after chunk (a run's settings) are placed once: onto a mesh over several
         # processes a placement costs ~1.5 ms a leaf (BENCHMARKS.md, "Several processes").
         last = placed.get(mesh)
@@ -134,9 +138,9 @@ def make_batch(block_fn: BlockFn, axis: int = 0, inputs_axis: int | None = None,
 
     def run(state, inputs, n: int):
         # Placing the inputs as the program expects them keeps one compilation per shape.
-        fn = compiled(int(n), device_count_for(_size(state, axis), devices))
+        fn = compiled(int(n), mesh_of(state))
         state, outputs = fn(*place(state, inputs))
         # Several processes: the state stays spread over them; the outputs come back whole (one all-gather).
-        return state, distributed.host(outputs) if several else outputs
+        return state, distributed.host(outputs) if distributed.process_count() > 1 else outputs
 
     return Batch(run=run, place=place)

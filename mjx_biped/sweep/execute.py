@@ -1,7 +1,8 @@
 """Running a sweep: each group as one compiled program, finished groups cached, then the outputs.
 
-Groups run one after another (``grouping.plan``), each sharded over every device (with several
-processes, ``engine.distributed``, over all of theirs); each finished group is
+Groups run one after another (``grouping.plan``), each sharded over every device; with several
+processes (``engine.distributed``) each process computes the groups dealt to it
+(``grouping.deal``) on its own devices, and the rest sharded over all; each finished group is
 saved in ``groups/`` (``cache``), so a stopped sweep resumes where it stopped,
 and a finished one whose ``done.json`` is current does nothing.  Offline
 groups run here (``run_group``), online ones in ``online.run_group``; their
@@ -10,6 +11,7 @@ outputs come from ``report`` and ``online_report``.
 
 from __future__ import annotations
 
+import contextlib
 import pathlib
 import time
 from typing import Callable, NamedTuple
@@ -19,8 +21,8 @@ import numpy as np
 from mjx_biped.engine import distributed
 from mjx_biped.runs import loop, resources
 from mjx_biped.sweep import cache, online, online_report, report
-from mjx_biped.sweep.grouping import UNITS, Group, plan, run_configs, work
-from mjx_biped.sweep.spec import Sweep
+from mjx_biped.sweep.grouping import UNITS, Group, deal, plan, run_configs, work
+from mjx_biped.sweep.spec import Sweep, SweepError
 from mjx_biped.tasks.offline import training
 from mjx_biped.tasks.online import env
 from mjx_biped.tasks.online import training as online_training
@@ -108,53 +110,80 @@ def check_memory(sweep: Sweep, group: Group) -> None:
 
 
 def run(sweep: Sweep, progress: bool = True, max_groups: int | None = None,
-        log: Callable[[str], None] = lambda s: None) -> Outcome:
+        log: Callable[[str], None] = lambda s: None, spread: bool = True) -> Outcome:
     """Runs (or resumes) a sweep into ``sweep.out`` and writes its outputs.
 
     Finished groups (``groups/<id>.npz``) are loaded, not recomputed; if every
     group is done and ``done.json`` matches the plan, nothing is done at all.
+    With several processes (``engine.distributed``) the groups to run are dealt
+    to them (``grouping.deal``): each computes its own alone, on its own devices
+    (``distributed.alone``), and saves them in ``groups/`` (on a file system all
+    of them see); the rest, fewer than the processes, and with ``spread=False``
+    every group, are sharded over all processes.  Then they meet and process 0
+    reads the others' groups from ``groups/`` and writes the outputs.
 
     Args:
       sweep: from ``load``/``parse``.
       progress: a tqdm bar over all the sweep's proposals (online: robot-cycles, at most).
-      max_groups: stop after computing this many groups (outputs are written
+      max_groups: compute at most this many groups in all (outputs are written
         only once every group is done); None: run to the end.
       log: receives one-line progress messages.
+      spread: deal the groups to the processes (else shard each over all of them).
     """
     from tqdm.auto import tqdm
 
     t_start = time.perf_counter()
     groups = plan(sweep)
+    outcome = lambda computed, complete, up_to_date: Outcome(
+        out=sweep.out, groups=len(groups), computed=computed, complete=complete, up_to_date=up_to_date,
+        seconds=time.perf_counter() - t_start)
     if cache.is_current(sweep, groups):
         log(f"sweep {sweep.name}: all {len(groups)} groups done and the outputs are up to date in {sweep.out}; nothing to do")
-        return Outcome(out=sweep.out, groups=len(groups), computed=0, complete=True, up_to_date=True,
-                       seconds=time.perf_counter() - t_start)
+        return outcome(0, True, True)
     results = {g.id: cache.load_group(sweep, g) for g in groups}
-    todo = [g for g in groups if results[g.id] is None]
+    missing = [g for g in groups if results[g.id] is None]
+    todo = missing[:max_groups]
+    distributed.check_same(" ".join(g.id for g in todo), "lists of finished groups (the sweep directory must be on "
+                           "a file system every process sees)")
+    processes = distributed.process_count()
+    own, shared = deal(sweep, todo, processes) if spread else (((),) * processes, tuple(todo))
     for g in todo:  # before anything is written or compiled
         check_memory(sweep, g)
+    for g in shared:  # the batch sharded over the processes: chains (offline), robots (online)
+        n, what = (g.slots * g.static.chains, "robot count (settings × chains)") if sweep.task == "online" else \
+            (g.static.chains, "chains")
+        distributed.check_divides(n, f"group {g.id}'s {what}")
     cache.prepare_dir(sweep)
     shapes = len({g.static for g in groups})
+    how = "" if processes == 1 else (f" ({'+'.join(str(len(o)) for o in own)} dealt to the {processes} processes, "
+                                     f"{len(shared)} sharded over all)")
     log(f"sweep {sweep.name}: {len(sweep.configs)} settings in {len(groups)} groups ({shapes} compiled "
-        f"shape{'s' * (shapes > 1)}); {len(groups) - len(todo)} done, {len(todo)} to run -> {sweep.out}")
-    computed = 0
+        f"shape{'s' * (shapes > 1)}); {len(groups) - len(missing)} done, {len(missing)} to run{how} -> {sweep.out}")
     run_one, write_outputs = KINDS[sweep.task]
+    mine = own[distributed.process_index()]
     with tqdm(total=sum(work(sweep, g) for g in groups), disable=not progress, unit=UNITS[sweep.task][0],
               unit_scale=True, desc=f"sweep {sweep.name}", dynamic_ncols=True,
               initial=sum(work(sweep, g) for g in groups if results[g.id] is not None)) as bar:
-        for g in todo:
-            if max_groups is not None and computed >= max_groups:
-                log(f"sweep {sweep.name}: stopped after {computed} groups (max_groups); run again to resume")
-                return Outcome(out=sweep.out, groups=len(groups), computed=computed, complete=False, up_to_date=False,
-                               seconds=time.perf_counter() - t_start)
-            bar.set_postfix(group=f"{groups.index(g) + 1}/{len(groups)}", settings=len(g.members))
-            data = run_one(sweep, g, bar.update)
-            cache.save_group(sweep, g, data)
-            results[g.id] = data
-            computed += 1
-    outputs = write_outputs(sweep, groups, results)
-    cache.mark_done(sweep, groups, outputs)
-    log(f"sweep {sweep.name}: wrote {', '.join(outputs)} to {sweep.out} ({computed} groups computed, "
-        f"{time.perf_counter() - t_start:.0f} s)")
-    return Outcome(out=sweep.out, groups=len(groups), computed=computed, complete=True, up_to_date=False,
-                   seconds=time.perf_counter() - t_start)
+        for n, g in enumerate((*mine, *shared), 1):
+            bar.set_postfix(group=f"{n}/{len(mine) + len(shared)}", settings=len(g.members))
+            with distributed.alone() if g in mine else contextlib.nullcontext():
+                results[g.id] = run_one(sweep, g, bar.update)
+                cache.save_group(sweep, g, results[g.id])
+        distributed.barrier(f"sweep {sweep.name}: {len(todo)} groups computed")
+        with distributed.agree(SweepError):  # process 0 reads the groups the others computed
+            for p, theirs in enumerate(own):
+                for g in theirs if distributed.is_main() and p != distributed.process_index() else ():
+                    results[g.id] = cache.load_group(sweep, g)
+                    if results[g.id] is None:
+                        raise SweepError(f"group {g.id}, computed by process {p}, is not in {sweep.out / 'groups'}: "
+                                         "the sweep directory must be on a file system every process sees")
+                    bar.update(work(sweep, g))
+    if len(todo) < len(missing):
+        log(f"sweep {sweep.name}: stopped after {len(todo)} groups (max_groups); run again to resume")
+        return outcome(len(todo), False, False)
+    if distributed.is_main():
+        outputs = write_outputs(sweep, groups, results)
+        cache.mark_done(sweep, groups, outputs)
+        log(f"sweep {sweep.name}: wrote {', '.join(outputs)} to {sweep.out} ({len(todo)} groups computed, "
+            f"{time.perf_counter() - t_start:.0f} s)")
+    return outcome(len(todo), True, False)

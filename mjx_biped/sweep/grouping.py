@@ -4,7 +4,8 @@ Settings that share their static shapes (offline: network, K, proposal kind,
 chains, epochs, chunk length; online: motion, network, K, physics backend,
 robots, cycles) are packed along a settings axis S and run as one compiled
 program, in groups of at most ``group_chains`` chains (online: robots), one
-group after another (the offline engine is fastest at ~32 chains per device).
+group after another (the offline engine is fastest at ~32 chains per device);
+with several processes ``deal`` says which process computes which group.
 """
 
 from __future__ import annotations
@@ -78,3 +79,22 @@ UNITS = {"offline": ("prop", proposals), "online": ("robot-cycle", robot_cycles)
 def work(sweep: Sweep, group: Group) -> int:
     """What a group computes, in the sweep kind's unit (``UNITS``: proposals or robot-cycles)."""
     return UNITS[sweep.task][1](sweep, group)
+
+
+def deal(sweep: Sweep, groups, processes: int) -> tuple[tuple[tuple[Group, ...], ...], tuple[Group, ...]]:
+    """Which of ``processes`` processes computes which of ``groups``: ``(own, shared)``.
+
+    ``own[p]`` are the groups process p computes alone, ``shared`` those every
+    process computes together (each sharded over all of them).  Whole rounds of
+    ``processes`` groups are dealt, the most ``work`` first, each to the process
+    with the least work so far; the rest, fewer than ``processes`` and the least
+    work, are shared (dealt, they would leave a process idle).  Each keeps the plan's order.
+    """
+    order = sorted(range(len(groups)), key=lambda i: -work(sweep, groups[i]))  # ties in the plan's order
+    dealt = len(groups) - len(groups) % processes
+    own, load = [[] for _ in range(processes)], [0] * processes
+    for i in order[:dealt]:
+        p = load.index(min(load))
+        own[p].append(i)
+        load[p] += work(sweep, groups[i])
+    return tuple(tuple(groups[i] for i in sorted(o)) for o in own), tuple(groups[i] for i in sorted(order[dealt:]))
