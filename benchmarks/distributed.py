@@ -8,6 +8,13 @@ The set-ups, each in fresh processes:
   ``python -m mjx_biped.launch -n 2`` starts them; the batch sharded over the global mesh;
 - ``2x1u``: the same, unpinned (each process one single-threaded device, the OS places them).
 
+With ``--sweeps``, two sweeps instead (``SWEEPS``: an offline one of 4 equal groups,
+an online one of 2), each run end to end by ``sweep.execute.run`` (outputs
+included) on ``1x2``, ``2x1-shard`` (2x1, each group sharded over both processes,
+``--shard-groups``) and ``2x1-spread`` (2x1, the groups dealt to the processes,
+the default): a worker runs the sweep once (compiles included: ``first``), then
+``repeats`` times into fresh directories; their section is its own in BENCHMARKS.md.
+
 Offline (64 and 256 chains): the default offline task (paper settings: 840
 parameters, 50 postures, K = 100, one weight per proposal) through the library's
 runner, one call = one chunk of a run (``RunConfig().chunk_epochs`` epochs through
@@ -29,15 +36,18 @@ then what crosses processes: the all-gather of the chunk's outputs).
     python benchmarks/distributed.py                       # print the table
     python benchmarks/distributed.py --write BENCHMARKS.md # also replace its section there
     python benchmarks/distributed.py --quick               # smoke run (64 chains, one round)
+    python benchmarks/distributed.py --sweeps --write BENCHMARKS.md  # the sweeps: spread against sharded
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import datetime
 import json
 import os
+import pathlib
 import shlex
 import statistics
 import subprocess
@@ -55,6 +65,31 @@ ONLINE_ROBOTS = 8  # per group: 3 groups, 24 robots (the online CLI's default ba
 ONLINE_CYCLES = 200  # one call
 K = 100
 START, END = "<!-- distributed-bench:start -->", "<!-- distributed-bench:end -->"
+SWEEP_SETUPS = ("1x2", "2x1-shard", "2x1-spread")
+# Two sweeps of equal groups: offline 8 settings x 16 chains in groups of 32 chains (4 groups, paper settings
+# but T0 and 200 epochs); online 4 cells of 4 robots (frontal, native, 1,000 cycles) in groups of 8 (2 groups).
+SWEEPS = {
+    "sweep": """task = "offline"
+out = "unused"
+epochs = 200
+chains = 16
+chunk_epochs = 50
+group_chains = 32
+[grid]
+t0 = [0.0001, 0.001, 0.01, 0.1, 1.0, 10.0, 100.0, 1000.0]
+""",
+    "online-sweep": """task = "online"
+out = "unused"
+motion = "frontal"
+physics = "native"
+chains = 4
+max_cycles = 1000
+group_chains = 8
+[grid]
+tilt_deg = [0.0, 0.5, 1.0, 1.5]
+""",
+}
+SWEEP_START, SWEEP_END = "<!-- distributed-sweep-bench:start -->", "<!-- distributed-sweep-bench:end -->"
 ONE_DEVICE = "--xla_force_host_platform_device_count=1"
 TIMEOUT_S = 600  # one worker launch
 
@@ -92,6 +127,39 @@ def _online():
         return robots
     n = ONLINE_ROBOTS * len(cfg.groups())
     return call, training.init_robots(cfg, online, settings), n * ONLINE_CYCLES
+
+
+def sweep_worker(ns: argparse.Namespace) -> None:
+    """Runs the sweep ``ns.worker`` (of ``SWEEPS``) in this process (one of several, with the cluster flags):
+    once, then ``ns.repeats`` times timed, each into a fresh directory beside ``ns.out``."""
+    from mjx_biped.cli.args import join_cluster
+    from mjx_biped.engine import devices, distributed
+    from mjx_biped.sweep import execute, grouping, spec
+
+    devices.use_cpu_cores()
+    join_cluster(ns, "benchmarks/distributed.py")
+    import jax
+
+    where = pathlib.Path(ns.out).parent  # shared by the processes
+    if distributed.is_main():
+        (where / "sweep.toml").write_text(SWEEPS[ns.worker])
+    distributed.barrier("sweep file")
+    sweep = spec.load(where / "sweep.toml")
+    work = sum(grouping.work(sweep, g) for g in grouping.plan(sweep))
+
+    def once(i: int) -> float:
+        distributed.barrier(f"run {i}")  # the processes start together
+        t = time.perf_counter()
+        outcome = execute.run(dataclasses.replace(sweep, out=where / f"run-{i}"), progress=False,
+                              spread=ns.setup != "2x1-shard")
+        assert outcome.complete and outcome.computed == outcome.groups
+        return time.perf_counter() - t
+    first_s = once(0)
+    rates = [work / once(i) for i in range(1, ns.repeats + 1)]
+    if distributed.is_main():
+        with open(ns.out, "w") as f:
+            json.dump(dict(setup=ns.setup, devices=jax.device_count(), processes=jax.process_count(),
+                           groups=len(grouping.plan(sweep)), first_call_s=first_s, rates=rates), f)
 
 
 def worker(ns: argparse.Namespace) -> None:
@@ -168,7 +236,7 @@ def run_setup(setup: str, workload: str, repeats: int, repeat_s: float) -> dict:
             own = ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
             with _environment(env):
                 procs = launch.start([[*base, *own, "--process-id", str(i)] for i in range(2)],
-                                     launch.core_shares(2) if setup == "2x1" else None)
+                                     None if setup == "2x1u" else launch.core_shares(2))
             code = launch.wait(procs)
         else:
             code = subprocess.run(base, env=env, timeout=TIMEOUT_S).returncode
@@ -179,7 +247,7 @@ def run_setup(setup: str, workload: str, repeats: int, repeat_s: float) -> dict:
 
 
 def setups_of(workload: str) -> tuple[str, ...]:
-    return ONLINE_SETUPS if workload == ONLINE else SETUPS
+    return SWEEP_SETUPS if workload in SWEEPS else ONLINE_SETUPS if workload == ONLINE else SETUPS
 
 
 def measure(workloads: tuple[str, ...], rounds: int, repeats: int, repeat_s: float) -> dict:
@@ -190,9 +258,10 @@ def measure(workloads: tuple[str, ...], rounds: int, repeats: int, repeat_s: flo
             for setup in setups_of(w):
                 res = run_setup(setup, w, repeats, repeat_s)
                 results.setdefault((setup, w), []).append(res)
+                host = f", {res['gather_ms']:.2f} ms per call in distributed.host" if "gather_ms" in res else ""
                 log(f"round {r + 1}/{rounds}: {setup} on {w} ({res['devices']} devices): "
-                    f"{statistics.median(res['rates']):,.0f}/s, {res['gather_ms']:.2f} ms per call in "
-                    f"distributed.host (first call {res['first_call_s']:.1f} s); load {os.getloadavg()[0]:.2f}")
+                    f"{statistics.median(res['rates']):,.0f}/s{host} (first call {res['first_call_s']:.1f} s); "
+                    f"load {os.getloadavg()[0]:.2f}")
     return results
 
 
@@ -217,6 +286,41 @@ def _row(results: dict, workload: str, ratios: tuple[tuple[str, str], ...]) -> t
            + " | " + " | ".join(f"{med[a] / med[b]:.2f}×" for a, b in ratios)
            + f" | {_paired(rounds, '2x1', '1x2')} | {gather:.1f} |")
     return row, med["2x1"] / med["1x2"]
+
+
+def render_sweeps(results: dict, command: str, load: tuple[float, ...], args) -> str:
+    """The sweeps' section: per sweep and set-up the work per second, the first run's seconds, the ratios."""
+    ratios = (("2x1-spread", "2x1-shard"), ("2x1-spread", "1x2"), ("2x1-shard", "1x2"))
+    lines = [SWEEP_START, "## Several processes on one CPU: a sweep's groups spread or sharded", "",
+             f"- command: `{command}`",
+             f"- machine: {cpu_model()}, {os.cpu_count()} cores; load average before / after: "
+             f"{load[0]:.2f} / {load[1]:.2f} (1 min)",
+             f"- code: {code_version()}; measured {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC",
+             f"- method: {args.rounds} rounds, each running every set-up in fresh processes in turn; per launch the "
+             f"sweep once (compiles included: `first s`), then {args.repeats} timed runs into fresh directories "
+             "(`sweep.execute.run` end to end: groups, `groups/`, outputs); figures are medians over every timed run "
+             "(± half the min–max range); the paired ratio is the median over rounds of the ratio within a round",
+             "- sweeps (`SWEEPS` in the script): offline 8 settings × 16 chains, 200 epochs, K = 100, in 4 groups of "
+             "32 chains; online 4 cells × 4 robots (frontal, native, 1,000 cycles) in 2 groups of 8 robots",
+             "- set-ups: 1x2 = one process, 2 single-threaded devices; 2x1-shard = 2 pinned processes of one device "
+             "each, every group sharded over both (`--shard-groups`); 2x1-spread = the same processes, the groups "
+             "dealt to them, each computed alone (the default)", "",
+             "| sweep | " + " | ".join(f"{s} work/s" for s in SWEEP_SETUPS) + " | "
+             + " | ".join(f"{s} first s" for s in SWEEP_SETUPS) + " | "
+             + " | ".join(f"{a} / {b}" for a, b in ratios) + " | spread / shard paired |",
+             "|---" + "|---:" * (2 * len(SWEEP_SETUPS) + len(ratios) + 1) + "|"]
+    for w in SWEEPS:
+        every, rounds = _figures(results, w)
+        med = {s: statistics.median(v) for s, v in every.items()}
+        first = {s: statistics.median(res["first_call_s"] for res in results[(s, w)]) for s in SWEEP_SETUPS}
+        unit = "robot-cycles" if w == "online-sweep" else "proposals"
+        lines.append(f"| {w} ({results[(SWEEP_SETUPS[0], w)][0]['groups']} groups; {unit}) | "
+                     + " | ".join(f"{med[s]:,.0f} ({spread(every[s])})" for s in SWEEP_SETUPS) + " | "
+                     + " | ".join(f"{first[s]:.1f}" for s in SWEEP_SETUPS) + " | "
+                     + " | ".join(f"{med[a] / med[b]:.2f}×" for a, b in ratios)
+                     + f" | {_paired(rounds, '2x1-spread', '2x1-shard')} |")
+    lines.append(SWEEP_END)
+    return "\n".join(lines)
 
 
 def render(results: dict, workloads: tuple[str, ...], command: str, load: tuple[float, ...], args) -> str:
@@ -271,8 +375,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--repeat-s", type=float, default=2.0)
     p.add_argument("--no-online", action="store_true", help="leave out the online loop's row")
+    p.add_argument("--sweeps", action="store_true", help="measure the sweeps (SWEEPS: groups spread or sharded) "
+                                                         "instead, into their own section")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
-    p.add_argument("--setup", choices=SETUPS, default="1x2", help=argparse.SUPPRESS)
+    p.add_argument("--setup", choices=(*SETUPS, *SWEEP_SETUPS[1:]), default="1x2", help=argparse.SUPPRESS)
     p.add_argument("--out", default=None, help=argparse.SUPPRESS)
     add_cluster_arguments(p)
     return p.parse_args(argv)
@@ -281,17 +387,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if args.worker is not None:
-        worker(args)
+        (sweep_worker if args.worker in SWEEPS else worker)(args)
         return 0
     t = time.perf_counter()
     if args.quick:
         args.rounds, args.repeats, args.repeat_s = 1, 2, 1.0
-    workloads = tuple(map(str, CHAINS[:1] if args.quick else CHAINS)) + (() if args.no_online else (ONLINE,))
+    workloads = tuple(SWEEPS) if args.sweeps else \
+        tuple(map(str, CHAINS[:1] if args.quick else CHAINS)) + (() if args.no_online else (ONLINE,))
     load0 = os.getloadavg()[0]
     results = measure(workloads, args.rounds, args.repeats, args.repeat_s)
-    command = "python benchmarks/distributed.py " + " ".join(map(shlex.quote, argv or sys.argv[1:]))
-    section = render(results, workloads, command.strip(), (load0, os.getloadavg()[0]), args)
-    return publish(section, args.write, START, END, log, t)
+    command = ("python benchmarks/distributed.py " + " ".join(map(shlex.quote, argv or sys.argv[1:]))).strip()
+    load = (load0, os.getloadavg()[0])
+    if args.sweeps:
+        return publish(render_sweeps(results, command, load, args), args.write, SWEEP_START, SWEEP_END, log, t)
+    return publish(render(results, workloads, command, load, args), args.write, START, END, log, t)
 
 
 if __name__ == "__main__":
