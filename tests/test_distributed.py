@@ -19,9 +19,11 @@ import pytest
 from test_sweep import tiny_file
 from test_training import states_equal, tree_digest
 
+from mjx_biped import sweep
 from mjx_biped.cli import anneal, online
 from mjx_biped.cli import sweep as sweep_cli
 from mjx_biped.runs.checkpoint import Checkpoints
+from mjx_biped.sweep.grouping import deal, plan
 from mjx_biped.tasks.offline import training
 from mjx_biped.tasks.online import env
 from mjx_biped.tasks.online import training as online_training
@@ -163,6 +165,19 @@ def test_launcher_bad_input_is_one_line():
                               text=True, timeout=60, env={**os.environ, "PYTHONPATH": str(ROOT)})
         assert done.returncode == 2 and len(done.stderr.strip().splitlines()) <= 2, done.stderr
         assert "error:" in done.stderr.strip().splitlines()[-1]
+
+
+def test_groups_are_dealt_in_whole_rounds_by_work_and_the_rest_shared(tmp_path):
+    """``grouping.deal``: each group to the least loaded process, the most work first; fewer left than processes
+    are shared (sharded over all); one process computes everything alone."""
+    sw = sweep.load(tiny_file(tmp_path))
+    g = plan(sw)  # 4 groups of equal work
+    assert deal(sw, g, 1) == ((g,), ())
+    assert deal(sw, g, 2) == (((g[0], g[2]), (g[1], g[3])), ())
+    assert deal(sw, g, 3) == (((g[0],), (g[1],), (g[2],)), (g[3],))
+    assert deal(sw, g, 5) == (((),) * 5, g)
+    big = (*g[:3], g[3]._replace(slots=3 * g[3].slots))  # 3 units of work against 1 each
+    assert deal(sw, big, 2) == (((big[3],), big[:3]), ())
 
 
 @pytest.mark.timeout(3 * TIMEOUT_S)

@@ -40,8 +40,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--shard-groups", action="store_true",
                    help="several processes: shard every group over all of them, one group after another (default: "
-                        "deal the groups to the processes, each computing its own alone; fewer groups left than "
-                        "processes are sharded); the results are the same")
+                        "deal the groups to the processes, each computing its own alone, which is faster for groups "
+                        "of equal work; fewer groups left than processes are sharded). For groups of very unequal "
+                        "work (a sweep over chains or epochs), where dealt ones would leave a process idle. The "
+                        "results are the same")
     add_cluster_arguments(p)
     return p
 
