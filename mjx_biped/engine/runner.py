@@ -7,9 +7,10 @@ A per-block function ``block_fn(state, inputs, n) -> (state, outputs)`` runs
 ``jax.shard_map`` (the most devices that divide the batch, so a prime count runs
 on one; with several processes, ``engine.distributed``, one global mesh over
 every process's devices, all of them, and the outputs come back whole to every
-process; inside ``distributed.alone``, this process's devices only) and, where a device's share is a multiple of ``block`` and larger, runs
-it in blocks of ``block`` one after another (``lax.map``), each block through
-all ``n`` steps, so its working set stays in cache.  The layouts in use:
+process; inside ``distributed.alone`` this process's devices only) and, where a
+device's share is a multiple of ``block`` and larger, runs it in blocks of
+``block`` one after another (``lax.map``), each block through all ``n`` steps,
+so its working set stays in cache.  The layouts in use:
 
 - the offline engine: state ``[S, C, ...]`` (settings × chains), ``axis=1``,
   settings ``[S]`` replicated (``inputs_axis=None``);

@@ -164,20 +164,19 @@ def run(sweep: Sweep, progress: bool = True, max_groups: int | None = None,
     with tqdm(total=sum(work(sweep, g) for g in groups), disable=not progress, unit=UNITS[sweep.task][0],
               unit_scale=True, desc=f"sweep {sweep.name}", dynamic_ncols=True,
               initial=sum(work(sweep, g) for g in groups if results[g.id] is not None)) as bar:
-        for n, g in enumerate((*mine, *shared), 1):
-            bar.set_postfix(group=f"{n}/{len(mine) + len(shared)}", settings=len(g.members))
+        for g in (*mine, *shared):
+            bar.set_postfix(group=f"{groups.index(g) + 1}/{len(groups)}", settings=len(g.members))
             with distributed.alone() if g in mine else contextlib.nullcontext():
                 results[g.id] = run_one(sweep, g, bar.update)
                 cache.save_group(sweep, g, results[g.id])
         distributed.barrier(f"sweep {sweep.name}: {len(todo)} groups computed")
         with distributed.agree(SweepError):  # process 0 reads the groups the others computed
-            for p, theirs in enumerate(own):
-                for g in theirs if distributed.is_main() and p != distributed.process_index() else ():
-                    results[g.id] = cache.load_group(sweep, g)
-                    if results[g.id] is None:
-                        raise SweepError(f"group {g.id}, computed by process {p}, is not in {sweep.out / 'groups'}: "
-                                         "the sweep directory must be on a file system every process sees")
-                    bar.update(work(sweep, g))
+            for g in [g for g in todo if results[g.id] is None] if distributed.is_main() else ():
+                results[g.id] = cache.load_group(sweep, g)
+                if results[g.id] is None:
+                    raise SweepError(f"group {g.id}, computed by another process, is not in {sweep.out / 'groups'}: "
+                                     "the sweep directory must be on a file system every process sees")
+                bar.update(work(sweep, g))
     if len(todo) < len(missing):
         log(f"sweep {sweep.name}: stopped after {len(todo)} groups (max_groups); run again to resume")
         return outcome(len(todo), False, False)
