@@ -10,10 +10,12 @@ The set-ups, each in fresh processes:
 
 With ``--sweeps``, two sweeps instead (``SWEEPS``: an offline one of 4 equal groups,
 an online one of 2), each run end to end by ``sweep.execute.run`` (outputs
-included) on ``1x2``, ``2x1-shard`` (2x1, each group sharded over both processes,
-``--shard-groups``) and ``2x1-spread`` (2x1, the groups dealt to the processes,
-the default): a worker runs the sweep once (compiles included: ``first``), then
-``repeats`` times into fresh directories; their section is its own in BENCHMARKS.md.
+included) on ``1x2`` and on ``2x1`` in both its ways, ``2x1-shard`` (each group
+sharded over both processes, ``--shard-groups``) and ``2x1-spread`` (the groups
+dealt to the processes, the default), which the same two processes take turns at
+(spread, shard, shard, spread, ...): a worker runs the sweep once per way
+(compiles included: ``first``), then ``repeats`` times per way into fresh
+directories; their section is its own in BENCHMARKS.md.
 
 Offline (64 and 256 chains): the default offline task (paper settings: 840
 parameters, 50 postures, K = 100, one weight per proposal) through the library's
@@ -45,6 +47,7 @@ import argparse
 import contextlib
 import dataclasses
 import datetime
+import itertools
 import json
 import os
 import pathlib
@@ -65,7 +68,7 @@ ONLINE_ROBOTS = 8  # per group: 3 groups, 24 robots (the online CLI's default ba
 ONLINE_CYCLES = 200  # one call
 K = 100
 START, END = "<!-- distributed-bench:start -->", "<!-- distributed-bench:end -->"
-SWEEP_SETUPS = ("1x2", "2x1-shard", "2x1-spread")
+SWEEP_SETUPS = ("1x2", "2x1-shard", "2x1-spread")  # 2x1's two ways come from one launch of 2x1
 # Two sweeps of equal groups: offline 8 settings x 16 chains in groups of 32 chains (4 groups, paper settings
 # but T0 and 200 epochs); online 4 cells of 4 robots (frontal, native, 1,000 cycles) in groups of 8 (2 groups).
 SWEEPS = {
@@ -130,8 +133,9 @@ def _online():
 
 
 def sweep_worker(ns: argparse.Namespace) -> None:
-    """Runs the sweep ``ns.worker`` (of ``SWEEPS``) in this process (one of several, with the cluster flags):
-    once, then ``ns.repeats`` times timed, each into a fresh directory beside ``ns.out``."""
+    """Runs the sweep ``ns.worker`` (of ``SWEEPS``) in this process (one of several, with the cluster flags),
+    each run into a fresh directory beside ``ns.out``: once per way (2x1: spread and sharded), then
+    ``ns.repeats`` times per way, timed, the ways taking turns (ABBA)."""
     from mjx_biped.cli.args import join_cluster
     from mjx_biped.engine import devices, distributed
     from mjx_biped.sweep import execute, grouping, spec
@@ -147,19 +151,27 @@ def sweep_worker(ns: argparse.Namespace) -> None:
     sweep = spec.load(where / "sweep.toml")
     work = sum(grouping.work(sweep, g) for g in grouping.plan(sweep))
 
-    def once(i: int) -> float:
+    runs = itertools.count()
+
+    def once(way: str) -> float:
+        i = next(runs)
         distributed.barrier(f"run {i}")  # the processes start together
         t = time.perf_counter()
         outcome = execute.run(dataclasses.replace(sweep, out=where / f"run-{i}"), progress=False,
-                              spread=ns.setup != "2x1-shard")
+                              spread=way == "2x1-spread")
         assert outcome.complete and outcome.computed == outcome.groups
         return time.perf_counter() - t
-    first_s = once(0)
-    rates = [work / once(i) for i in range(1, ns.repeats + 1)]
+    ways = SWEEP_SETUPS[1:] if distributed.process_count() > 1 else SWEEP_SETUPS[:1]
+    first = {w: once(w) for w in ways}
+    rates = {w: [] for w in ways}
+    for r in range(ns.repeats):
+        for w in ways if r % 2 else ways[::-1]:
+            rates[w].append(work / once(w))
     if distributed.is_main():
         with open(ns.out, "w") as f:
-            json.dump(dict(setup=ns.setup, devices=jax.device_count(), processes=jax.process_count(),
-                           groups=len(grouping.plan(sweep)), first_call_s=first_s, rates=rates), f)
+            json.dump({w: dict(setup=w, devices=jax.device_count(), processes=jax.process_count(),
+                               groups=len(grouping.plan(sweep)), first_call_s=first[w], rates=rates[w])
+                       for w in ways}, f)
 
 
 def worker(ns: argparse.Namespace) -> None:
@@ -250,18 +262,24 @@ def setups_of(workload: str) -> tuple[str, ...]:
     return SWEEP_SETUPS if workload in SWEEPS else ONLINE_SETUPS if workload == ONLINE else SETUPS
 
 
+def launches_of(workload: str) -> tuple[str, ...]:
+    """The set-ups launched for ``workload`` (a sweep's 2x1 launch times both its ways)."""
+    return ("1x2", "2x1") if workload in SWEEPS else setups_of(workload)
+
+
 def measure(workloads: tuple[str, ...], rounds: int, repeats: int, repeat_s: float) -> dict:
     """``{(setup, workload): [the result of each round]}``, set-ups taking turns within each round."""
     results: dict[tuple[str, str], list[dict]] = {}
     for r in range(rounds):
         for w in workloads:
-            for setup in setups_of(w):
-                res = run_setup(setup, w, repeats, repeat_s)
-                results.setdefault((setup, w), []).append(res)
-                host = f", {res['gather_ms']:.2f} ms per call in distributed.host" if "gather_ms" in res else ""
-                log(f"round {r + 1}/{rounds}: {setup} on {w} ({res['devices']} devices): "
-                    f"{statistics.median(res['rates']):,.0f}/s{host} (first call {res['first_call_s']:.1f} s); "
-                    f"load {os.getloadavg()[0]:.2f}")
+            for launched in launches_of(w):
+                out = run_setup(launched, w, repeats, repeat_s)
+                for setup, res in (out.items() if w in SWEEPS else [(launched, out)]):
+                    results.setdefault((setup, w), []).append(res)
+                    host = f", {res['gather_ms']:.2f} ms per call in distributed.host" if "gather_ms" in res else ""
+                    log(f"round {r + 1}/{rounds}: {setup} on {w} ({res['devices']} devices): "
+                        f"{statistics.median(res['rates']):,.0f}/s{host} (first call {res['first_call_s']:.1f} s); "
+                        f"load {os.getloadavg()[0]:.2f}")
     return results
 
 
@@ -296,10 +314,12 @@ def render_sweeps(results: dict, command: str, load: tuple[float, ...], args) ->
              f"- machine: {cpu_model()}, {os.cpu_count()} cores; load average before / after: "
              f"{load[0]:.2f} / {load[1]:.2f} (1 min)",
              f"- code: {code_version()}; measured {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC",
-             f"- method: {args.rounds} rounds, each running every set-up in fresh processes in turn; per launch the "
-             f"sweep once (compiles included: `first s`), then {args.repeats} timed runs into fresh directories "
-             "(`sweep.execute.run` end to end: groups, `groups/`, outputs); figures are medians over every timed run "
-             "(± half the min–max range); the paired ratio is the median over rounds of the ratio within a round",
+             f"- method: {args.rounds} rounds, each launching 1x2 and then 2x1 in fresh processes; per launch, per way "
+             f"of running the sweep (2x1: spread and sharded, in the same two processes), the sweep once (compiles "
+             f"included: `first s`), then {args.repeats} timed runs into fresh directories, 2x1's two ways taking "
+             "turns (spread, shard, shard, spread, …); a run is `sweep.execute.run` end to end (groups, `groups/`, "
+             "outputs); figures are medians over every timed run (± half the min–max range); the paired ratio is the "
+             "median over rounds of the ratio of the two ways' medians within a round's 2x1 launch",
              "- sweeps (`SWEEPS` in the script): offline 8 settings × 16 chains, 200 epochs, K = 100, in 4 groups of "
              "32 chains; online 4 cells × 4 robots (frontal, native, 1,000 cycles) in 2 groups of 8 robots",
              "- set-ups: 1x2 = one process, 2 single-threaded devices; 2x1-shard = 2 pinned processes of one device "
@@ -378,7 +398,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--sweeps", action="store_true", help="measure the sweeps (SWEEPS: groups spread or sharded) "
                                                          "instead, into their own section")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
-    p.add_argument("--setup", choices=(*SETUPS, *SWEEP_SETUPS[1:]), default="1x2", help=argparse.SUPPRESS)
+    p.add_argument("--setup", choices=SETUPS, default="1x2", help=argparse.SUPPRESS)
     p.add_argument("--out", default=None, help=argparse.SUPPRESS)
     add_cluster_arguments(p)
     return p.parse_args(argv)
