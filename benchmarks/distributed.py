@@ -316,7 +316,9 @@ def render_sweeps(results: dict, command: str, load: tuple[float, ...], args) ->
              f"- code: {code_version()}; measured {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC",
              f"- method: {args.rounds} rounds, each launching 1x2 and then 2x1 in fresh processes; per launch, per way "
              f"of running the sweep (2x1: spread and sharded, in the same two processes), the sweep once (compiles "
-             f"included: `first s`), then {args.repeats} timed runs into fresh directories, 2x1's two ways taking "
+             f"included: `first s`; 2x1-shard's runs first in its launch, so it also pays the processes' one-time "
+             f"costs, imports and the first outputs, which 2x1-spread's then does not), then {args.repeats} timed "
+             "runs into fresh directories, 2x1's two ways taking "
              "turns (spread, shard, shard, spread, …); a run is `sweep.execute.run` end to end (groups, `groups/`, "
              "outputs); figures are medians over every timed run (± half the min–max range); the paired ratio is the "
              "median over rounds of the ratio of the two ways' medians within a round's 2x1 launch",
