@@ -6,8 +6,9 @@ traced fields (tilt, mass, Δc, Δe, T0 and the schedule, the ankle rule's gain
 and dead band, the SA epoch cap, …: ``task.Settings`` is per robot), so their
 robots run side by side as one batch of the environment (``env.make``), in the
 one run loop (``runs.loop``), until every robot has a verdict or has run
-``max_cycles``: all at once, or ``lanes`` at a time (``Lanes``).  Each cell's robots are those of an online run of that
-config alone with seed ``run_seed`` (``training.init_robots``).  With several
+``max_cycles``: all at once, or ``lanes`` at a time (``Lanes``).  Each cell's
+robots are those of an online run of that config alone with seed ``run_seed``
+(``training.init_robots``).  With several
 processes (``engine.distributed``) a group's robots are sharded over all of them,
 or over one process's own devices where the group is dealt to it (``execute.run``).
 """
