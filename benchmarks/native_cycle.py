@@ -25,9 +25,17 @@ another, median of repeats:
   that leaves the physics as it is: observer, networks, ankle rule, verdicts;
 - ``loop, no SA``: the same with the native step (the custom call);
 - ``loop``: SA as ``OnlineConfig()`` configures it (the first targets: the
-  robots anneal), as ``env.make`` runs it (``Env.batch_step``: Algorithm 3 for
-  the pending robots only); ``every robot a lane``: ``vmap(Env.step)``, the SA's
-  while-loop over every robot, as before ``env.learn_pending``.
+  robots anneal, the worst case), as ``env.make`` runs it (``Env.batch_step``:
+  Algorithm 3 for the pending robots only); ``every robot a lane``:
+  ``vmap(Env.step)``, the SA's while-loop over every robot, as before
+  ``env.learn_pending``;
+- ``loop, the whole job``: the default job's loop (``env.make``'s ``run``, records
+  included, chunks of ``chunk_cycles``) from the start until every robot has a
+  verdict (the default job's ~24k cycles, where a robot anneals in ~4 % of its
+  cycles; at most ``max_cycles``): what the job sees, per robot-step run.
+
+Every stage's robots are the clean group of ``OnlineConfig()`` with ``chains`` set to
+the robot count (the perturbed groups' models step at the same cost).
 
     python benchmarks/native_cycle.py                       # print the section
     python benchmarks/native_cycle.py --write BENCHMARKS.md # also replace it there
@@ -47,23 +55,33 @@ from common import code_version, publish
 
 START, END = "<!-- native-cycle:start -->", "<!-- native-cycle:end -->"
 CYCLES = 50
+JOB = "loop (SA as configured), the whole job"
+
+
+def ran(out) -> int:
+    """``CYCLES``, once the stage's ``out`` is computed."""
+    import jax
+
+    jax.block_until_ready(out)
+    return CYCLES
 
 
 def log(msg: str) -> None:
     print(f"[native_cycle] {msg}", file=sys.stderr, flush=True)
 
 
-def timed(fns: dict, repeats: int) -> dict[str, float]:
-    """Median wall seconds of each ``fns[name]()`` over ``repeats`` rounds (after one warm-up call each); a
-    round calls every stage once, so that the stages share the machine's load, which shifts on a shared one."""
-    for fn in fns.values():
-        fn()
+def timed(fns: dict, repeats: int, warm_ups: dict) -> dict[str, float]:
+    """Median wall seconds per cycle of each ``fns[name]()``, which returns the cycles it ran, over ``repeats``
+    rounds (after one warm-up call each: ``warm_ups[name]()`` where given, else the stage); a round calls
+    every stage once, so that the stages share the machine's load, which shifts on a shared one."""
+    for name, fn in fns.items():
+        warm_ups.get(name, fn)()
     out = {name: [] for name in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
             t = time.perf_counter()
-            fn()
-            out[name].append(time.perf_counter() - t)
+            cycles = fn()
+            out[name].append((time.perf_counter() - t) / cycles)
     return {name: statistics.median(x) for name, x in out.items()}
 
 
@@ -98,14 +116,14 @@ def bare_batch(stepper, tilt, mass):
     return step
 
 
-def stages(robots: int, repeats: int) -> dict[str, float]:
-    """µs per cycle of each stage for ``robots`` robots."""
+def stages(robots: int, repeats: int) -> tuple[dict[str, float], int]:
+    """µs per cycle of each stage for ``robots`` robots, and the cycles of the whole job."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     from mjx_biped.robot import model, native
-    from mjx_biped.tasks.online import env, physics, training
+    from mjx_biped.tasks.online import env, physics, task, training
 
     m = model.load()
     config = training.OnlineConfig(chains=robots, tilt_deg=0.0, added_mass=0.0, physics="native")
@@ -126,7 +144,7 @@ def stages(robots: int, repeats: int) -> dict[str, float]:
     for name, one in (("rollout (mujoco.rollout from Python)", bare_rollout(stepper, tilt, mass)),
                       ("Batch (mujoco.batch from Python)", bare_batch(stepper, tilt, mass)),
                       ("Stepper.step from Python", lambda s, w, c: stepper.step(tilt, mass, s, w, c))):
-        out[name] = lambda one=one: [one(state, warm, c64) for _ in range(CYCLES)]
+        out[name] = lambda one=one: len([one(state, warm, c64) for _ in range(CYCLES)])
 
     shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), robots0.data)
     ready = jax.tree.map(np.asarray, robots0.data), np.ones(robots, bool)
@@ -146,7 +164,7 @@ def stages(robots: int, repeats: int) -> dict[str, float]:
     for name, step in (("no-op callback", noop_step), ("physics step (pure_callback + Stepper)", callback.step),
                        ("physics step (FFI custom call)", nat.step)):
         f = scan_of(step)
-        out[name] = lambda f=f: jax.block_until_ready(f(robots0.data))
+        out[name] = lambda f=f: ran(f(robots0.data))
 
     still = nat._replace(step=lambda d, c, pp: (d, jnp.bool_(True)))
     nosa = settings._replace(max_epochs=jnp.zeros_like(settings.max_epochs))
@@ -155,18 +173,33 @@ def stages(robots: int, repeats: int) -> dict[str, float]:
                                  ("loop (SA as configured), every robot a lane", nat, settings, True)):
         stepper_env = dataclasses.replace(e, physics=phys)
         f = loop_of(jax.vmap(stepper_env.step) if lanes else stepper_env.batch_step)
-        out[name] = lambda f=f, s=s: jax.block_until_ready(f(robots0, s))
-    return {k: 1e6 * v / CYCLES for k, v in timed(out, repeats).items()}
+        out[name] = lambda f=f, s=s: ran(f(robots0, s))
+
+    job_cycles = []
+
+    def whole_job() -> int:
+        """The job's loop until every robot has a verdict (or ``max_cycles``): the cycles run."""
+        r, n = robots0, 0
+        while n < config.max_cycles and (np.asarray(r.status) == task.Verdict.RUNNING).any():
+            r, n = on.run(r, settings, config.chunk_cycles)[0], n + config.chunk_cycles
+        job_cycles.append(n)
+        return n
+
+    out[JOB] = whole_job
+    first_chunk = lambda: ran(on.run(robots0, settings, config.chunk_cycles))  # compiles the job's program
+    return {k: 1e6 * v for k, v in timed(out, repeats, {JOB: first_chunk}).items()}, job_cycles[0]
 
 
-def render(results: dict[int, dict[str, float]], command: str, load: tuple) -> str:
+def render(results: dict[int, dict[str, float]], job_cycles: dict[int, int], command: str, load: tuple) -> str:
     import jax
 
     names = list(next(iter(results.values())))
+    cycles = " / ".join(f"{n:,}" for n in job_cycles.values())
     lines = [START, "## Native loop: one cycle, stage by stage", "",
              "µs per control cycle (the whole batch) on one XLA device (`mujoco.rollout` on "
-             f"{os.cpu_count()} threads), {CYCLES} cycles per call, median of repeats, each repeat a round over "
-             "every stage; the stages are described in `benchmarks/native_cycle.py`.", "",
+             f"{os.cpu_count()} threads), {CYCLES} cycles per call (the whole job: until every robot has a "
+             f"verdict, {cycles} cycles), median of repeats, each repeat a round over every stage; the stages are "
+             "described in `benchmarks/native_cycle.py`.", "",
              "| stage | " + " | ".join(f"{r} robots: µs/cycle | µs/robot-step" for r in results) + " |",
              "|---|" + "---:|---:|" * len(results)]
     for n in names:
@@ -184,7 +217,10 @@ def render(results: dict[int, dict[str, float]], command: str, load: tuple) -> s
                      f"{v['loop (SA as configured)']:,.0f} µs per cycle = controller (observer, networks, ankle rule, "
                      f"verdicts) {v['loop, no physics, no SA']:,.0f} + physics step {ffi:,.0f} + SA {sa:,.0f} (the "
                      f"stages' sum against the whole: {v['loop, no physics, no SA'] + ffi:,.0f} vs "
-                     f"{v['loop, no SA']:,.0f} without SA).")
+                     f"{v['loop, no SA']:,.0f} without SA). **The loop with SA against bare rollout: "
+                     f"{bare / v[JOB]:.2f}x over the whole job** ({job_cycles[r]:,} cycles; issue 9's target: "
+                     f"≥ 0.5x at 12 robots, ≥ 0.7x at 64), {bare / v['loop (SA as configured)']:.2f}x in the first "
+                     f"{CYCLES} cycles (every robot anneals: the worst case).")
     lines += ["", f"- load average (1, 5, 15 min) before / after: {load[0]} / {load[1]}; jax {jax.__version__}",
               f"- code: {code_version()}; command: `{command}`", END]
     return "\n".join(lines)
@@ -198,13 +234,13 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     load0 = " ".join(f"{x:.2f}" for x in os.getloadavg())
-    results = {}
+    results, job_cycles = {}, {}
     for r in (int(x) for x in args.robots.split(",")):
         log(f"{r} robots")
-        results[r] = stages(r, args.repeats)
+        results[r], job_cycles[r] = stages(r, args.repeats)
     load1 = " ".join(f"{x:.2f}" for x in os.getloadavg())
     command = "python benchmarks/native_cycle.py " + shlex.join(argv if argv is not None else sys.argv[1:])
-    return publish(render(results, command.strip(), (load0, load1)), args.write, START, END, log, t0)
+    return publish(render(results, job_cycles, command.strip(), (load0, load1)), args.write, START, END, log, t0)
 
 
 if __name__ == "__main__":
