@@ -129,7 +129,8 @@ def learn_pending(learn: Callable[..., Learned], group: int, chains: sa.ChainSta
     def run_group(i, out: Learned) -> Learned:
         lanes = jax.lax.dynamic_slice(order, (i * g,), (g,))
         take = lambda tree: jax.tree.map(lambda x: x.at[lanes].get(mode="clip"), tree)
-        new = lanes_learn(take(chains), lanes < r, take(tasks), take(settings))
+        # A group's robots are not yet written in ``out``: its chains gathered from there, updated in place.
+        new = lanes_learn(take(out.chain), lanes < r, take(tasks), take(settings))
         return jax.tree.map(lambda a, b: a.at[lanes].set(b, mode="drop"), out, new)
 
     return jax.lax.fori_loop(0, n_groups, run_group, start)
@@ -251,16 +252,16 @@ class Env:
         cycle = robot.cycle + 1
         chain = learned.chain
         new = Robot(
-            data=d,
-            chain=chain, command=command, balance=balance, accepted=accepted,
+            data=d, chain=None, command=command, balance=balance, accepted=accepted,
             target=robot.target + advance.astype(jnp.int32), learned=is_learned & ~advance,
             error=jnp.where(learned_now, chain.energy, robot.error), cycle=cycle, status=status,
             finished=jnp.where(status != Verdict.RUNNING, cycle, -1), outside=sensed.fall.outside,
             unsupported=sensed.fall.unsupported, settled=settled, worst_excursion=sensed.worst, buffer=None)
-        # Freeze a robot that no longer runs; the buffer is left out of the select (it is
-        # written in place above, only while running), which would copy it every cycle.
-        frozen = jax.tree.map(lambda a, b_: jnp.where(running, a, b_), new, robot._replace(buffer=None))
-        return frozen._replace(buffer=buffer)
+        # Freeze a robot that no longer runs.  The buffer (written above only while running) and the chain
+        # (Algorithm 3 changes it only where pending, so while running) are left out of the select, which
+        # would copy them every cycle.
+        frozen = jax.tree.map(lambda a, b_: jnp.where(running, a, b_), new, robot._replace(chain=None, buffer=None))
+        return frozen._replace(chain=chain, buffer=buffer)
 
     def step(self, robot: Robot, settings: Settings) -> Robot:
         """One control cycle of one robot (the module docstring's 1-4)."""

@@ -265,9 +265,12 @@ def learn(step: Callable, energy_fn: sa.Energy, chain: sa.ChainState, learned: j
     new, _ = jax.lax.while_loop(cond, lambda c: (step(c[0], s_cycle)[0], c[1] + 1), (start, jnp.int32(0)))
     # With max_epochs = 0 (driving fixed networks) the outputs are taken as they are.
     learned_now = pending & ((new.best_energy <= delta_e) | (settings.max_epochs == 0))
-    new = new._replace(params=jnp.where(learned_now, new.best_params, new.params),
-                       energy=jnp.where(learned_now, new.best_energy, new.energy))
-    return jax.tree.map(lambda a, b: jnp.where(pending, a, b), new, chain), learned_now
+    params = jnp.where(learned_now, new.best_params, new.params)
+    # A chain not pending is left as it was: its parameters without a select (the loop did not move them), which
+    # would keep the old ones alive past the update and copy a batch of chains updated in place.
+    kept = jax.tree.map(lambda a, b: jnp.where(pending, a, b), new._replace(params=None, energy=jnp.where(
+        learned_now, new.best_energy, new.energy)), chain._replace(params=None))
+    return kept._replace(params=params), learned_now
 
 
 def push(buffer: Buffer, x: jax.Array, y: jax.Array, on: jax.Array) -> Buffer:
