@@ -252,7 +252,8 @@ class Env:
         cycle = robot.cycle + 1
         chain = learned.chain
         new = Robot(
-            data=d, chain=None, command=command, balance=balance, accepted=accepted,
+            data=d,
+            chain=chain, command=command, balance=balance, accepted=accepted,
             target=robot.target + advance.astype(jnp.int32), learned=is_learned & ~advance,
             error=jnp.where(learned_now, chain.energy, robot.error), cycle=cycle, status=status,
             finished=jnp.where(status != Verdict.RUNNING, cycle, -1), outside=sensed.fall.outside,
@@ -260,7 +261,8 @@ class Env:
         # Freeze a robot that no longer runs.  The buffer (written above only while running) and the chain
         # (Algorithm 3 changes it only where pending, so while running) are left out of the select, which
         # would copy them every cycle.
-        frozen = jax.tree.map(lambda a, b_: jnp.where(running, a, b_), new, robot._replace(chain=None, buffer=None))
+        frozen = jax.tree.map(lambda a, b_: jnp.where(running, a, b_), new._replace(chain=None),
+                              robot._replace(chain=None, buffer=None))
         return frozen._replace(chain=chain, buffer=buffer)
 
     def step(self, robot: Robot, settings: Settings) -> Robot:
