@@ -70,10 +70,13 @@ def _size(tree, axis: int) -> int:
 
 class Batch(NamedTuple):
     """``run(state, inputs, n) -> (state, outputs)``, ``n`` static; ``place(state, inputs)``: both
-    put on the devices as ``run`` expects them (``run`` does it too; a placed input costs it nothing)."""
+    put on the devices as ``run`` expects them (``run`` does it too; a placed input costs it nothing);
+    ``prepare(state, inputs, n)``: compiles ``run``'s program for arrays of these shapes (``jax.ShapeDtypeStruct``
+    leaves will do), so that a later ``run`` of them compiles nothing (on a thread: while the state is made)."""
 
     run: Callable[[Any, Any, int], tuple[Any, Any]]
     place: Callable[[Any, Any], tuple[Any, Any]]
+    prepare: Callable[[Any, Any, int], None]
 
 
 def make_batch(block_fn: BlockFn, axis: int = 0, inputs_axis: int | None = None, block: int | None = None,
@@ -144,4 +147,10 @@ def make_batch(block_fn: BlockFn, axis: int = 0, inputs_axis: int | None = None,
         # Several processes: the state stays spread over them; the outputs come back whole (one all-gather).
         return state, distributed.host(outputs) if distributed.process_count() > 1 else outputs
 
-    return Batch(run=run, place=place)
+    def prepare(state, inputs, n: int) -> None:
+        mesh = mesh_of(state)
+        shaped = lambda tree, a: jax.tree.map(lambda x: jax.ShapeDtypeStruct(
+            x.shape, x.dtype, sharding=jax.sharding.NamedSharding(mesh, spec(a))), tree)
+        compiled(int(n), mesh).lower(shaped(state, axis), shaped(inputs, inputs_axis)).compile()
+
+    return Batch(run=run, place=place, prepare=prepare)

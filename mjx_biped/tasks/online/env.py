@@ -295,10 +295,12 @@ class Env:
 
 class Online(NamedTuple):
     """The compiled pieces: ``init(keys [R], settings [R]) -> Robot [R]``;
-    ``run(robots, settings, n_cycles) -> (robots, Record [n/record_every, R])``."""
+    ``run(robots, settings, n_cycles) -> (robots, Record [n/record_every, R])``; ``prepare(robots, settings,
+    n_cycles)`` compiles ``run``'s program for these shapes ahead (``runner.Batch.prepare``)."""
 
     init: Callable[..., Robot]
     run: Callable[..., tuple[Robot, Record]]
+    prepare: Callable[..., None]
     step: Callable[[Robot, Settings], Robot]  # one cycle of one robot
     energy: Callable[[jax.Array, task.Task], jax.Array]
     outputs: Callable[[jax.Array, jax.Array], jax.Array]  # (params [P], x [..., 44]) -> [..., 8]
@@ -341,4 +343,8 @@ def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
             raise ValueError(f"n_cycles must be a multiple of record_every={controller.record_every}")
         return (one if crowded(robots.cycle.shape[0]) else batch).run(robots, settings, n_cycles)
 
-    return Online(init=jax.jit(jax.vmap(env.init)), run=run, step=env.step, energy=env.energy, outputs=env.outputs)
+    def prepare(robots: Robot, settings: Settings, n_cycles: int) -> None:
+        (one if crowded(robots.cycle.shape[0]) else batch).prepare(robots, settings, n_cycles)
+
+    return Online(init=jax.jit(jax.vmap(env.init)), run=run, prepare=prepare, step=env.step, energy=env.energy,
+                  outputs=env.outputs)

@@ -86,10 +86,12 @@ def robot_bytes(config: OnlineConfig, online: env.Online) -> float:
     return resources.nbytes(abstract_batch(one, online)) / len(one.groups())
 
 
-def _check_memory(config: OnlineConfig, online: env.Online) -> None:
-    """Refuses a batch that cannot fit (its robots and settings, ``abstract_batch``)."""
+def _check_memory(config: OnlineConfig, online: env.Online) -> tuple[env.Robot, task.Settings]:
+    """Refuses a batch that cannot fit (its robots and settings, ``abstract_batch``); returns their shapes."""
     robots = config.chains * len(config.groups())
-    resources.check(resources.nbytes(abstract_batch(config, online)), f"{robots:,} robots", "use fewer --chains")
+    shapes = abstract_batch(config, online)
+    resources.check(resources.nbytes(shapes), f"{robots:,} robots", "use fewer --chains")
+    return shapes
 
 
 def run_directory(run_dir: str | pathlib.Path) -> rundir.RunDir:
@@ -153,7 +155,11 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
             raise ConfigError(f"{rd.path} was made with --physics {made}; it cannot resume with {config.physics} "
                               f"(the physics state differs)")
     online = env.make(config.controller)
-    _check_memory(config, online)
+    shapes = _check_memory(config, online)
+    # A fresh run's first chunk compiles on a thread (XLA releases the GIL) while the robots are made: the
+    # chunk's compile is the largest single cost of a default run. Several processes compile in the loop.
+    ahead = concurrent.futures.ThreadPoolExecutor(1) if not resume and distributed.process_count() == 1 else None
+    compiling = ahead and ahead.submit(online.prepare, *shapes, chunk_rule(config)(0))
     settings = batch_settings(config)
     if resume:
         robots, cycle = restore(rd.path, config, online, settings)
@@ -179,6 +185,9 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
                     standing=f"{int(np.sum(status <= task.Verdict.COMPLETED))}/{len(status)}",
                     done=int(np.sum(status == task.Verdict.COMPLETED)))
 
+    if ahead is not None:
+        compiling.result()  # its errors are the loop's
+        ahead.shutdown()
     t_start = time.perf_counter()
     with rd.checkpoints() as ckpt, loop.progress_bar(config.max_cycles, cycle, "online", "cycle", postfix,
                                                      progress) as bar:
