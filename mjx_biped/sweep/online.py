@@ -8,9 +8,9 @@ robots run side by side as one batch of the environment (``env.make``), in the
 one run loop (``runs.loop``), until every robot has a verdict or has run
 ``max_cycles``: all at once, or ``lanes`` at a time (``Lanes``).  Each cell's
 robots are those of an online run of that config alone with seed ``run_seed``
-(``training.init_robots``).  With several
-processes (``engine.distributed``) a group's robots are sharded over all of them,
-or over one process's own devices where the group is dealt to it (``execute.run``).
+(``training.init_robots``).  With several processes (``engine.distributed``) a
+group's robots are sharded over all of them, or over one process's own devices
+where the group is dealt to it (``execute.run``).
 """
 
 from __future__ import annotations
@@ -141,8 +141,9 @@ def run_group(sweep: Sweep, group: Group, on_chunk: Callable[[int], None] = lamb
         pool.refill(state)
         return pool.robots
 
+    rule = training.chunk_rule(static)
     done = loop.run(pool.robots, 0, n * static.max_cycles, lambda r, c: online.run(r, pool.settings, c),
-                    lambda _: pool.chunk(training.chunk_rule(static)), sink=sink, after_chunk=after,
+                    lambda _: pool.chunk(rule), sink=sink, after_chunk=after,
                     progress=lambda c, r, rec: on_chunk(c * len(pool.robot)),
                     watchdog=loop.watchdog(static.watchdog_minutes, f"python -m mjx_biped.sweep: group {group.id}"))
     o = {k: np.asarray(v).reshape(len(members), static.chains)[:real] for k, v in pool.outcome().items()}
