@@ -55,6 +55,10 @@ class OnlineConfig(JsonConfig):
     stall_cycles: int = param(0, group="controller", low=0, traced=True,
                               help="cycles a target may stay unlearned (set-points held while Algorithm 3 "
                                    "anneals) before the robot is judged stalled; 0 = never, the paper's rule")
+    sa_group: int = param(1, group="controller", low=1, high=4096, identity=False,
+                          help="Algorithm 3 anneals the robots whose target is pending in vmapped groups of this "
+                               "many (1 and 2 give the same bits; larger groups are faster where many robots "
+                               "anneal at once, and may round an energy differently in its last bit)")
     t0: float = like(RunConfig, "t0", 1e-3)
     delta_t: float = like(RunConfig, "delta_t", 0.85, help="cooling factor in (0, 1]")
     temp_var: int = like(RunConfig, "temp_var", 5, help="SA epochs between coolings")
@@ -91,7 +95,7 @@ class OnlineConfig(JsonConfig):
     @property
     def controller(self) -> task.Controller:
         return task.Controller(physics=physics.resolve(self.physics), hidden=tuple(self.hidden), k=self.k,
-                               record_every=self.record_every)
+                               record_every=self.record_every, sa_group=self.sa_group)
 
     def resolved(self) -> OnlineConfig:
         """This config with ``physics`` resolved (``auto`` → the backend it runs on here)."""
