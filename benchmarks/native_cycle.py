@@ -166,7 +166,7 @@ def stages(robots: int, repeats: int) -> tuple[dict[str, float], int]:
         f = scan_of(step)
         out[name] = lambda f=f: ran(f(robots0.data))
 
-    still = nat._replace(step=lambda d, c, pp: (d, jnp.bool_(True)))
+    still = nat._replace(step=lambda d, c, pp, active=True: (d, jnp.bool_(True)))
     nosa = settings._replace(max_epochs=jnp.zeros_like(settings.max_epochs))
     for name, phys, s, lanes in (("loop, no physics, no SA", still, nosa, False), ("loop, no SA", nat, nosa, False),
                                  ("loop (SA as configured)", nat, settings, False),

@@ -314,7 +314,7 @@ def test_only_pending_robots_anneal_and_the_batch_is_the_vmapped_one_to_the_bit(
 
     def run(group, batched):
         e = env.Env.of(dataclasses.replace(CONFIG.controller, sa_group=group), mj_model)
-        e = dataclasses.replace(e, physics=e.physics._replace(step=lambda d, c, p: (d, jnp.bool_(True))))
+        e = dataclasses.replace(e, physics=e.physics._replace(step=lambda d, c, p, active=True: (d, jnp.bool_(True))))
         step = e.batch_step if batched else jax.vmap(e.step)
         cycle = lambda r, _: (step(r, settings), r.chain.epoch)
         out, epochs = jax.jit(lambda r: jax.lax.scan(cycle, r, None, length=40))(robots)

@@ -128,6 +128,13 @@ def test_the_custom_call_steps_as_the_callback_to_the_bit(mj_model):
     for x, y in zip(jax.tree.leaves(da), jax.tree.leaves(d0)):  # robot 1 as it was, the others moved
         np.testing.assert_array_equal(np.asarray(x)[1], np.asarray(y)[1])
         assert (np.asarray(x)[0] != np.asarray(y)[0]).any()
+    # A robot not active (one the loop keeps frozen) is not stepped: it keeps its values, ok; the others step alike.
+    step = jax.jit(jax.vmap(physics.make_native(mj_model).step))
+    (skipped, ok_skipped), (stepped, _) = (step(d0, ctrl, p, jnp.arange(7) != i) for i in (0, -1))
+    assert np.asarray(ok_skipped)[0]
+    for x, y, z in zip(*map(jax.tree.leaves, (skipped, stepped, d0))):
+        np.testing.assert_array_equal(np.asarray(x)[0], np.asarray(z)[0])
+        np.testing.assert_array_equal(np.asarray(x)[1:], np.asarray(y)[1:])
     stepper, pool = native.Stepper(mj_model, threads=2), rollout.Rollout(nthread=2)
     tilt, mass = np.asarray(p.tilt), np.asarray(p.added_mass)
     state, warm = (np.asarray(x)[[0, 2, 3]].view(np.float64) for x in (d0.state, d0.warmstart))

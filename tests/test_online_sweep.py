@@ -98,8 +98,9 @@ def test_outputs_and_resume(resumed):
 @pytest.mark.timeout(400)
 def test_a_cell_is_an_online_run_alone_and_does_not_depend_on_its_group_or_lane(resumed, tmp_path):
     packed = sweep.load(tiny_file(tmp_path, "packed", group_chains=4))
-    # The same 4 robots through 2 lanes: robots 2 and 3 start at cycle 0 once 0 and 1 time out at 200.
-    laned = sweep.load(tiny_file(tmp_path, "laned", group_chains=4, extra="lanes = 2\n"))
+    # The same 4 robots through 2 lanes: robots 2 and 3 start at cycle 0 once 0 and 1 time out at 200; the two
+    # anneal side by side, vmapped (sa_group = 2, not of a setting's identity: the same robots).
+    laned = sweep.load(tiny_file(tmp_path, "laned", group_chains=4, extra="lanes = 2\nsa_group = 2\n"))
     assert len(sweep.plan(packed)) == 1 and len(sweep.plan(resumed)) == 2
     sweep.run(packed, progress=False)
     sweep.run(laned, progress=False)

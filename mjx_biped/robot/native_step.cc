@@ -5,7 +5,8 @@
 // into an mjData of an mjBatch's thread pool (mjb_apply), with the float32 controls; one mj_step on the
 // robot's perturbed model; the new state, the warm start recovered from the Euler update
 // (qvel' = qvel + h qacc, eulerdamp off), and the sensordata and qpos as float32 come back.  A robot whose
-// step goes non-finite or that MuJoCo resets (time != time + h) keeps its old values, and ok is false.
+// step goes non-finite or that MuJoCo resets (time != time + h) keeps its old values, and ok is false; a robot
+// not active (one whose state the loop keeps frozen) is not stepped: it keeps its old values, and ok is true.
 //
 // Each robot's model is looked up by the bits of its (tilt, added mass); a new pair asks the Python
 // resolver given to mjxb_context once (perturbation.native builds and keeps the model).  Nothing of a
@@ -44,6 +45,7 @@ std::vector<Context*> contexts;  // never freed: a handful per process
 
 struct Args {
   const mjModel* const* models;
+  const bool* active;
   const double* state;
   const double* warm;
   const float* ctrl;
@@ -63,14 +65,14 @@ bool Finite(const double* x, int n) {
   return true;
 }
 
-// robot i's old values as its new ones (a step that failed)
-void Keep(const mjModel* m, const Args* a, int i, int nstate) {
+// robot i's old values as its new ones (a step that failed, ok false; or none asked for)
+void Keep(const mjModel* m, const Args* a, int i, int nstate, bool ok = false) {
   std::memcpy(a->state_out + i * nstate, a->state + i * nstate, sizeof(double) * nstate);
   std::memcpy(a->warm_out + i * m->nv, a->warm + i * m->nv, sizeof(double) * m->nv);
   std::memcpy(a->sensordata_out + i * m->nsensordata, a->sensordata + i * m->nsensordata,
               sizeof(float) * m->nsensordata);
   std::memcpy(a->qpos_out + i * m->nq, a->qpos + i * m->nq, sizeof(float) * m->nq);
-  a->ok[i] = false;
+  a->ok[i] = ok;
 }
 
 // mjb_apply function: one mj_step of robot i, as mujoco.rollout steps it (one step, initial warm start)
@@ -78,6 +80,10 @@ void StepOne(const mjModel* /*batch's model*/, mjData* d, int i, void* arg) {
   const Args* a = static_cast<const Args*>(arg);
   const mjModel* m = a->models[i];
   const int nstate = mj_stateSize(m, mjSTATE_FULLPHYSICS), nv = m->nv, nq = m->nq;
+  if (!a->active[i]) {
+    Keep(m, a, i, nstate, /*ok=*/true);
+    return;
+  }
   const double* s = a->state + i * nstate;
   double* out = a->state_out + i * nstate;
   mju_zero(d->qfrc_applied, nv);
@@ -150,9 +156,9 @@ void Give(Context* c, mjBatch* b) {
   c->batches.push_back(b);
 }
 
-ffi::Error Step(int64_t context, ffi::Buffer<ffi::F32> tilt, ffi::Buffer<ffi::F32> mass, ffi::Buffer<ffi::U32> state,
-                ffi::Buffer<ffi::U32> warm, ffi::Buffer<ffi::F32> ctrl, ffi::Buffer<ffi::F32> sensordata,
-                ffi::Buffer<ffi::F32> qpos, ffi::ResultBuffer<ffi::U32> state_out,
+ffi::Error Step(int64_t context, ffi::Buffer<ffi::PRED> active, ffi::Buffer<ffi::F32> tilt, ffi::Buffer<ffi::F32> mass,
+                ffi::Buffer<ffi::U32> state, ffi::Buffer<ffi::U32> warm, ffi::Buffer<ffi::F32> ctrl,
+                ffi::Buffer<ffi::F32> sensordata, ffi::Buffer<ffi::F32> qpos, ffi::ResultBuffer<ffi::U32> state_out,
                 ffi::ResultBuffer<ffi::U32> warm_out, ffi::ResultBuffer<ffi::F32> sensordata_out,
                 ffi::ResultBuffer<ffi::F32> qpos_out, ffi::ResultBuffer<ffi::PRED> ok) {
   Context* c;
@@ -166,7 +172,7 @@ ffi::Error Step(int64_t context, ffi::Buffer<ffi::F32> tilt, ffi::Buffer<ffi::F3
   const mjModel* m = c->m;
   const int n = static_cast<int>(tilt.element_count());
   const size_t nstate = mj_stateSize(m, mjSTATE_FULLPHYSICS);
-  if (mass.element_count() != n || state.element_count() != 2 * nstate * n ||
+  if (active.element_count() != n || mass.element_count() != n || state.element_count() != 2 * nstate * n ||
       warm.element_count() != 2 * static_cast<size_t>(m->nv) * n || ctrl.element_count() != m->nu * n ||
       sensordata.element_count() != m->nsensordata * n || qpos.element_count() != m->nq * n) {
     return ffi::Error::InvalidArgument("native step operands do not fit the model");
@@ -179,6 +185,7 @@ ffi::Error Step(int64_t context, ffi::Buffer<ffi::F32> tilt, ffi::Buffer<ffi::F3
   mjBatch* b = Take(c, n);
   if (!b) return ffi::Error::Internal("mjb_makeBatch failed");
   Args args = {models.data(),
+               active.typed_data(),
                reinterpret_cast<const double*>(state.typed_data()),
                reinterpret_cast<const double*>(warm.typed_data()),
                ctrl.typed_data(),
@@ -216,6 +223,7 @@ extern "C" int64_t mjxb_context(const mjModel* m, int nthread, Resolver resolve)
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxbNativeStep, Step,
                               ffi::Ffi::Bind()
                                   .Attr<int64_t>("context")
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::U32>>()

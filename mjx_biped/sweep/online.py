@@ -52,19 +52,29 @@ class Lanes:
     """A group's robots stepped ``lanes`` at a time: a lane whose robot has its verdict (or reached
     ``max_cycles``) takes the group's next robot, so a finished robot stops costing cycles.
 
-    Each robot runs from its own cycle 0 whichever lane it gets and whenever
-    (lanes change only between chunks, at a multiple of ``record_every``); its
-    arithmetic is that of the robot alone (a batch's lanes never meet), so the
-    group's results do not depend on ``lanes`` (tested).  A lane left without a
-    robot keeps its last one frozen or, timed out, driving on without SA
-    (``max_epochs`` 0), its results already taken.
+    The robots take the lanes in a fixed shuffled order (``ENTRY_SEED``), not
+    cell by cell: the lanes are sharded over the devices in blocks, and a cell's
+    robots anneal alike (a cell whose robots all stall anneals in every cycle),
+    so in cell order one device could hold most of the annealing while the
+    other waits (1.5x slower, 192 robots of which 10 % anneal, all on one
+    device against spread).  Each robot runs from its own cycle 0 whichever
+    lane it gets and whenever (lanes change only between chunks, at a multiple
+    of ``record_every``); its arithmetic is that of the robot alone (a batch's
+    lanes never meet), so the group's results do not depend on ``lanes`` or
+    the order (tested).  A lane left without a robot keeps its last one frozen
+    or, timed out, driving on without SA (``max_epochs`` 0), its results
+    already taken.
     """
+
+    ENTRY_SEED = 0
 
     def __init__(self, robots: env.Robot, settings: task.Settings, lanes: int, max_cycles: int):
         import jax
 
         self.pool, self.pool_settings, self.max_cycles = robots, settings, max_cycles
-        self.robot = np.arange(min(lanes, robots.cycle.shape[0]))  # the robot in each lane; -1: none
+        n = robots.cycle.shape[0]
+        self.order = np.random.default_rng(self.ENTRY_SEED).permutation(n)  # the pool's robots in entry order
+        self.robot = self.order[:min(lanes, n)].copy()  # the robot in each lane; -1: none
         self.next = len(self.robot)
         self.robots, self.settings = (jax.tree.map(lambda x: x[self.robot], t) for t in (robots, settings))
         self.cycle = np.zeros(len(self.robot), np.int64)
@@ -90,7 +100,7 @@ class Lanes:
         outcome = _outcome(host)
         for lane in done:
             self.outcomes[int(self.robot[lane])] = {k: np.asarray(v[lane]) for k, v in outcome.items()}
-        fresh = np.arange(self.next, min(self.next + len(done), self.pool.cycle.shape[0]))
+        fresh = self.order[self.next:self.next + len(done)]
         lanes, idle = done[:len(fresh)], done[len(fresh):]
         self.next += len(fresh)
         self.robot[done], self.robot[lanes], self.cycle[lanes] = -1, fresh, 0

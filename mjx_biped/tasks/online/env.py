@@ -107,35 +107,40 @@ def learn_pending(learn: Callable[..., Learned], group: int, chains: sa.ChainSta
                   tasks: task.Task, settings: Settings) -> Learned:
     """``vmap(learn)(chains, pending, tasks, settings)`` over a batch ``[R]``, run for the pending robots only.
 
-    The pending robots are gathered into groups of ``group`` lanes (the last
-    one padded with idle lanes), and the groups run one after another, each as
-    a vmapped ``learn`` that waits only for its own slowest lane; a robot that
-    is not pending costs nothing (the plain vmap runs every lane until the
-    batch's slowest is done).  A robot's arithmetic is the plain vmap's: its
-    ``chain`` and ``learned_now`` are the same to the bit (tested for groups
-    of 1 and 4; ``Controller.sa_group``), and ``output`` is zero where it is
-    not pending (where ``learned_now`` is false).
+    The pending robots are gathered into as many full groups of ``group``
+    lanes as they fill, each run as a vmapped ``learn`` that waits only for
+    its own slowest lane, and the rest one by one, unbatched (a vmap of one
+    would select over the whole carry after every epoch); a robot that is not
+    pending costs nothing (the plain vmap runs every lane until the batch's
+    slowest is done).  A robot's arithmetic is the plain vmap's: its ``chain``
+    and ``learned_now`` are the same to the bit (tested for groups of 1 and
+    4; ``Controller.sa_group``), and ``output`` is zero where it is not
+    pending (where ``learned_now`` is false).
     """
     r = pending.shape[0]
     g = min(group, r)
-    n_groups = (jnp.sum(pending, dtype=jnp.int32) + g - 1) // g
-    # The pending robots' indices first, then r (no robot): a padding lane's gather clips, its scatter drops.
-    order = jnp.nonzero(pending, size=-(-r // g) * g, fill_value=r)[0]
+    n = jnp.sum(pending, dtype=jnp.int32)
+    # The pending robots' indices first, then r (no robot): a slice past them clips its gather, drops its scatter.
+    order = jnp.nonzero(pending, size=r + g, fill_value=r)[0]
     start = Learned(chain=chains, learned_now=jnp.zeros(r, bool), output=jnp.zeros((r, len(task.NET_JOINTS)),
                                                                                    jnp.float32))
+    lone = lambda *a: jax.tree.map(lambda x: x[None], learn(*jax.tree.map(lambda x: x[0], a)))
 
-    # One lane runs unbatched: a vmap of one would select over the whole carry after every epoch.
-    lanes_learn = jax.vmap(learn) if g > 1 else (
-        lambda *a: jax.tree.map(lambda x: x[None], learn(*jax.tree.map(lambda x: x[0], a))))
+    def lanes_of(size: int, lanes_learn: Callable[..., Learned]) -> Callable[[jax.Array, Learned], Learned]:
+        def run(at, out: Learned) -> Learned:
+            lanes = jax.lax.dynamic_slice(order, (at,), (size,))
+            take = lambda tree: jax.tree.map(lambda x: x.at[lanes].get(mode="clip"), tree)
+            # A group's robots are not yet written in ``out``: its chains gathered from there, updated in place.
+            new = lanes_learn(take(out.chain), lanes < r, take(tasks), take(settings))
+            return jax.tree.map(lambda a, b: a.at[lanes].set(b, mode="drop"), out, new)
+        return run
 
-    def run_group(i, out: Learned) -> Learned:
-        lanes = jax.lax.dynamic_slice(order, (i * g,), (g,))
-        take = lambda tree: jax.tree.map(lambda x: x.at[lanes].get(mode="clip"), tree)
-        # A group's robots are not yet written in ``out``: its chains gathered from there, updated in place.
-        new = lanes_learn(take(out.chain), lanes < r, take(tasks), take(settings))
-        return jax.tree.map(lambda a, b: a.at[lanes].set(b, mode="drop"), out, new)
-
-    return jax.lax.fori_loop(0, n_groups, run_group, start)
+    full = n // g if g > 1 else 0
+    out = start
+    if g > 1:
+        grouped = lanes_of(g, jax.vmap(learn))
+        out = jax.lax.fori_loop(0, full, lambda i, o: grouped(i * g, o), out)
+    return jax.lax.fori_loop(full * g, n, lanes_of(1, lone), out)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -248,7 +253,7 @@ class Env:
         reached = is_learned & task.reached(goal, command)
         advance = reached & (robot.target < settings.motion.shape[0] - 1)
         # Physics.
-        d, finite = self.physics.step(robot.data, self.ctrl(command), settings.perturbation)
+        d, finite = self.physics.step(robot.data, self.ctrl(command), settings.perturbation, running)
         settled = jnp.where(reached & ~advance, robot.settled + 1, 0)  # at the last target
         waited = jnp.where(sensed.pending, robot.waiting + 1, 0)  # this cycle included
         waiting = jnp.where(learned_now, 0, waited)

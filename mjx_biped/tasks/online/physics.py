@@ -58,8 +58,10 @@ class Physics(NamedTuple):
     Attributes:
       name: ``mjx`` or ``native``.
       init: ``init(p) -> data`` at rest at the model's initial pose, sensors computed.
-      step: ``step(data, ctrl [nu], p) -> (data, finite)``: one physics step;
-        a step that goes non-finite (natively: or that MuJoCo resets) leaves ``data`` as it was.
+      step: ``step(data, ctrl [nu], p, active=True) -> (data, finite)``: one physics step;
+        a step that goes non-finite (natively: or that MuJoCo resets) leaves ``data`` as it was.  A robot
+        not ``active`` (frozen by the loop, which keeps its old state) may be left unstepped: the custom
+        call skips it, the other ways step it all the same.
       sensed: ``sensed(data) -> (sensordata [nsensordata], qpos [nq])``.
       gravity: ``gravity(p) -> [3]`` gravity in the floor's frame.
       restart: ``restart(data) -> [n]``: what restarts the physics exactly (time, qpos, qvel, warm start) as
@@ -68,7 +70,7 @@ class Physics(NamedTuple):
 
     name: str
     init: Callable[[Perturbation], Any]
-    step: Callable[[Any, jax.Array, Perturbation], tuple[Any, jax.Array]]
+    step: Callable[..., tuple[Any, jax.Array]]
     sensed: Callable[[Any], tuple[jax.Array, jax.Array]]
     gravity: Callable[[Perturbation], jax.Array]
     restart: Callable[[Any], jax.Array]
@@ -102,7 +104,7 @@ def make_mjx(m: mujoco.MjModel) -> Physics:
         mxr = overrides.apply(mx, p)
         return mjx.forward(mxr, mjx.make_data(mxr))
 
-    def step(d: mjx.Data, ctrl: jax.Array, p: Perturbation) -> tuple[mjx.Data, jax.Array]:
+    def step(d: mjx.Data, ctrl: jax.Array, p: Perturbation, active=True) -> tuple[mjx.Data, jax.Array]:
         new = mjx.step(overrides.apply(mx, p), d.replace(ctrl=ctrl))
         finite = jnp.all(jnp.isfinite(new.qpos)) & jnp.all(jnp.isfinite(new.qvel))
         return _keep_finite(new, d, finite), finite
@@ -161,10 +163,11 @@ def _host_data(m: mujoco.MjModel, state: np.ndarray, warm: np.ndarray, sensordat
 
 
 def _host_step(stepper: native.Stepper, m: mujoco.MjModel):
-    """``host(tilt, added_mass, state, warm, ctrl, sensordata, qpos) -> (NativeData, ok)`` for ``pure_callback``:
-    ``stepper.step`` of the batch, the robots it could not step left as they were."""
+    """``host(active, tilt, added_mass, state, warm, ctrl, sensordata, qpos) -> (NativeData, ok)`` for
+    ``pure_callback``: ``stepper.step`` of the whole batch (``active`` aside), the robots it could not step left
+    as they were."""
 
-    def host(tilt, added_mass, state, warm, ctrl, sensordata, qpos):
+    def host(active, tilt, added_mass, state, warm, ctrl, sensordata, qpos):
         flat = lambda x: np.asarray(x).reshape(-1, x.shape[-1])
         *new, ok = stepper.step(tilt, added_mass, _f64(flat(state)), _f64(flat(warm)), flat(ctrl).astype(np.float64))
         old = NativeData(state=state, warmstart=warm, sensordata=sensordata, qpos=qpos)
@@ -205,8 +208,8 @@ def _ffi_step(stepper: native.Stepper, lib, shape: NativeData):
     call = jax.ffi.ffi_call(native_ffi.TARGET, (*flat, jax.ShapeDtypeStruct((), jnp.bool_)),
                             vmap_method="broadcast_all")
 
-    def step(*args):
-        *out, ok = call(*args, context=context)
+    def step(active, *args):
+        *out, ok = call(active, *args, context=context)
         return jax.tree.unflatten(tree, out), ok
 
     return step
@@ -230,9 +233,10 @@ def make_native(m: mujoco.MjModel, threads: int | None = None, ffi: bool = True)
     def init(p: Perturbation) -> NativeData:
         return jax.pure_callback(host_init, shape, p.tilt, p.added_mass, vmap_method="broadcast_all")
 
-    def step(d: NativeData, ctrl: jax.Array, p: Perturbation) -> tuple[NativeData, jax.Array]:
+    def step(d: NativeData, ctrl: jax.Array, p: Perturbation, active=True) -> tuple[NativeData, jax.Array]:
         f32 = lambda x: jnp.asarray(x, jnp.float32)
-        return native_step(f32(p.tilt), f32(p.added_mass), d.state, d.warmstart, f32(ctrl), d.sensordata, d.qpos)
+        return native_step(jnp.asarray(active, jnp.bool_), f32(p.tilt), f32(p.added_mass), d.state, d.warmstart,
+                           f32(ctrl), d.sensordata, d.qpos)
 
     g = float(-m.opt.gravity[2])
     return Physics(name="native", init=init, step=step, sensed=lambda d: (d.sensordata, d.qpos),

@@ -79,10 +79,13 @@ class Controller:
       record_every: cycles between two trajectory samples.
       robot_block: a device runs its robots in blocks of this many (MJX; on a CPU,
         ``env.make`` runs more than one block per device on one device: two hang).
-      sa_group: Algorithm 3 runs the robots that anneal in a cycle in groups of
-        this many lanes (``env.learn_pending``).  1 (measured fastest) and 2 give
-        the plain vmap's results to the bit; XLA may round other batch sizes
-        differently (groups of up to 4 changed one robot of the default job).
+      sa_group: Algorithm 3 runs the robots that anneal in a cycle in full
+        vmapped groups of this many lanes, the rest one by one
+        (``env.learn_pending``).  1 is fastest where few anneal at once (a
+        single run); 8 where many do (a sweep's lanes: 1.9x at 192 robots all
+        annealing).  Groups of 4, 8, 16 and 32 gave the bits of 1 (tested for
+        4; 50 cycles of 192 robots for the others), but XLA may round another
+        batch size differently.
       buffer_size: Algorithm 4 pairs kept per robot (a ring).
       height_drop: a root this far (m) below its start has fallen.
       min_support_load: share of the body weight below which the left foot has lost contact.
