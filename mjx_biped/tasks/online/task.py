@@ -283,10 +283,19 @@ def learn(step: Callable, energy_fn: sa.Energy, chain: sa.ChainState, learned: j
 
 
 def push(buffer: Buffer, x: jax.Array, y: jax.Array, on: jax.Array) -> Buffer:
-    """Algorithm 4: writes the pair ``(x, y)`` at the ring's position if ``on``."""
+    """Algorithm 4: writes the pair ``(x, y)`` at the ring's position if ``on``.
+
+    As a ``dynamic_update_slice`` of the row: batched, ``.at[slot].set`` (a
+    scatter) cost 3 µs per robot-step more at 192 robots (20.0 against 16.7,
+    the loop without SA), for the same values.
+    """
     slot = buffer.count % buffer.x.shape[0]
-    return Buffer(x=buffer.x.at[slot].set(jnp.where(on, x, buffer.x[slot])),
-                  y=buffer.y.at[slot].set(jnp.where(on, y, buffer.y[slot])), count=buffer.count + on)
+
+    def write(rows: jax.Array, row: jax.Array) -> jax.Array:
+        old = jax.lax.dynamic_slice_in_dim(rows, slot, 1)[0]
+        return jax.lax.dynamic_update_slice_in_dim(rows, jnp.where(on, row, old)[None], slot, 0)
+
+    return Buffer(x=write(buffer.x, x), y=write(buffer.y, y), count=buffer.count + on)
 
 
 def lean_directions(m: mujoco.MjModel) -> np.ndarray:
