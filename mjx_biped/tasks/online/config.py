@@ -56,9 +56,9 @@ class OnlineConfig(JsonConfig):
                               help="cycles a target may stay unlearned (set-points held while Algorithm 3 "
                                    "anneals) before the robot is judged stalled; 0 = never, the paper's rule")
     sa_group: int = param(1, group="controller", low=1, high=4096, identity=False,
-                          help="Algorithm 3 anneals the robots whose target is pending in vmapped groups of this "
-                               "many (1 and 2 give the same bits; larger groups are faster where many robots "
-                               "anneal at once, and may round an energy differently in its last bit)")
+                          help="Algorithm 3 anneals the robots whose target is pending in full vmapped groups of "
+                               "this many, the rest one by one (faster where many anneal at once; the bits of 1 "
+                               "wherever measured, though XLA may round another batch size differently)")
     t0: float = like(RunConfig, "t0", 1e-3)
     delta_t: float = like(RunConfig, "delta_t", 0.85, help="cooling factor in (0, 1]")
     temp_var: int = like(RunConfig, "temp_var", 5, help="SA epochs between coolings")

@@ -120,8 +120,7 @@ def learn_pending(learn: Callable[..., Learned], group: int, chains: sa.ChainSta
     r = pending.shape[0]
     g = min(group, r)
     n = jnp.sum(pending, dtype=jnp.int32)
-    # The pending robots' indices first, then r (no robot): a slice past them clips its gather, drops its scatter.
-    order = jnp.nonzero(pending, size=r + g, fill_value=r)[0]
+    order = jnp.nonzero(pending, size=r, fill_value=r)[0]  # the pending robots' indices first (every slice below)
     start = Learned(chain=chains, learned_now=jnp.zeros(r, bool), output=jnp.zeros((r, len(task.NET_JOINTS)),
                                                                                    jnp.float32))
     lone = lambda *a: jax.tree.map(lambda x: x[None], learn(*jax.tree.map(lambda x: x[0], a)))
@@ -135,10 +134,9 @@ def learn_pending(learn: Callable[..., Learned], group: int, chains: sa.ChainSta
             return jax.tree.map(lambda a, b: a.at[lanes].set(b, mode="drop"), out, new)
         return run
 
-    full = n // g if g > 1 else 0
-    out = start
+    full, out = 0, start
     if g > 1:
-        grouped = lanes_of(g, jax.vmap(learn))
+        full, grouped = n // g, lanes_of(g, jax.vmap(learn))
         out = jax.lax.fori_loop(0, full, lambda i, o: grouped(i * g, o), out)
     return jax.lax.fori_loop(full * g, n, lanes_of(1, lone), out)
 
