@@ -7,7 +7,7 @@ import optax
 import pytest
 
 from mjx_biped.engine import sa
-from mjx_biped.engine.schedule import make_schedule
+from mjx_biped.engine.schedule import make_schedule, temperature
 from mjx_biped.tasks.offline import objective
 
 P = 6
@@ -83,6 +83,39 @@ def test_state_energy_and_best_are_consistent(quad_runner):
     assert np.all(np.asarray(state.epoch) == 20)
 
 
+def test_the_best_is_the_lowest_point_an_epoch_passed_through_to_the_bit():
+    """An epoch keeps no copy of its best (``sa.best_after`` replays its moves): its best parameters are those
+    a chain that copies them after every proposal keeps, bit for bit."""
+    config = sa.Config(P, k=40)
+    kernel = sa.make_kernel(config, quadratic)
+    settings = jax.tree.map(lambda x: x[0], settings_for(t0=1.0, task=0.2))
+
+    @jax.jit
+    def both(state):
+        t = temperature(state.epoch, settings.schedule) * state.t_scale
+        draw = sa.draws(config, jax.random.fold_in(state.key, state.epoch), settings.limits_v, config.k)
+
+        def copying(c, d):
+            p, e, best_p, best_e = c
+            e_new = jax.vmap(lambda i, s: quadratic(sa.add_at(p, i, s), settings.task))(d[0][None], d[1][None])[0]
+            take = sa.metropolis(d[2], e_new - e, t)
+            p, e = sa.add_at(p, d[0], jnp.where(take, d[1], 0.0)), jnp.where(take, e_new, e)
+            return (p, e, jnp.where(e < best_e, p, best_p), jnp.minimum(e, best_e)), None
+
+        start = (state.params, quadratic(state.params, settings.task), state.best_params, state.best_energy)
+        return kernel.step(state, settings)[0], jax.lax.scan(copying, start, draw)[0]
+
+    state = kernel.init(jax.random.key(5), jnp.ones(P), settings)
+    moved_away = 0
+    for _ in range(12):
+        new, (params, e, best_p, best_e) = both(state)
+        for a, b in ((new.params, params), (new.energy, e), (new.best_params, best_p), (new.best_energy, best_e)):
+            np.testing.assert_array_equal(a, b)
+        moved_away += bool(new.best_energy < new.energy) and not np.array_equal(new.best_params, state.best_params)
+        state = new
+    assert moved_away >= 2  # epochs whose best lies inside them, neither at their end nor before them
+
+
 def test_one_proposal_moves_one_parameter_within_limits_v():
     runner = sa.make_runner(sa.make_kernel(sa.Config(P, k=1), quadratic))
     settings = settings_for(t0=1e9, limits_v=(0.1, 0.2))
@@ -92,6 +125,15 @@ def test_one_proposal_moves_one_parameter_within_limits_v():
     assert np.all(np.sum(step != 0, axis=-1) == 1)
     moved = step[step != 0]
     assert np.all((moved >= 0.1 - 1e-6) & (moved <= 0.2 + 1e-6))
+
+
+def test_add_at_adds_as_a_scatter_does_and_one_index_needs_no_scatter():
+    x = jnp.linspace(-1.0, 1.0, 7368, dtype=jnp.float32)
+    for idx, step in ((jnp.array([5]), jnp.array([0.0123], jnp.float32)), (jnp.array(7367), jnp.float32(-0.3)),
+                      (jnp.array([1, 9, 4]), jnp.array([0.1, -0.2, 0.3], jnp.float32))):
+        np.testing.assert_array_equal(sa.add_at(x, idx, step), x.at[idx].add(step))
+    one = jax.jit(sa.add_at).lower(x, jnp.array([5]), jnp.array([0.5], jnp.float32)).as_text()
+    assert "scatter" not in one and "dynamic_update_slice" in one
 
 
 def test_block_proposal_moves_k_distinct_parameters():

@@ -4,7 +4,8 @@ The engine shards chains over all local devices (``sa.make_runner``).  On a
 GPU or TPU host that needs nothing; on a CPU, XLA exposes one device that
 spreads each small operation over its threads, which is slower for this
 workload than one single-threaded device per core (DESIGN.md §4;
-BENCHMARKS.md measures both).  ``use_cpu_cores`` asks XLA for the latter.
+BENCHMARKS.md measures both).  ``use_cpu_cores`` asks XLA for the latter, and for small loops compiled whole
+(``LOOP_OPTION``).
 """
 
 from __future__ import annotations
@@ -14,6 +15,12 @@ import warnings
 
 DEVICE_FLAG = "--xla_force_host_platform_device_count"
 THREAD_FLAG = "--xla_cpu_multi_thread_eigen"
+OPTIONS_FLAG = "--xla_backend_extra_options"
+# XLA:CPU runs a while loop op by op, one dispatch per operation and iteration, once its body moves more than
+# ~1 KB per iteration; under this threshold it compiles the loop into one function.  An SA epoch (K proposals
+# over 7,368 parameters) is such a loop: compiled whole it runs ~2x faster (BENCHMARKS.md).  A loop holding a
+# scatter, a sort or a custom call is never compiled whole, so the loops that must stay op by op do.
+LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold=1000000000"
 
 
 def cpu_cores() -> int:
@@ -28,8 +35,12 @@ def use_cpu_cores(n: int | None = None) -> None:
     sets either flag, it is left alone: the environment wins, so
     ``XLA_FLAGS=--xla_force_host_platform_device_count=1`` runs JAX's default
     set-up (one multi-threaded CPU device).  Accelerator devices are unaffected.
+    Loops are compiled whole (``LOOP_OPTION``) unless ``XLA_FLAGS`` sets
+    ``--xla_backend_extra_options`` itself.
     """
     flags = os.environ.get("XLA_FLAGS", "")
+    if OPTIONS_FLAG not in flags:
+        flags = os.environ["XLA_FLAGS"] = f"{flags} {OPTIONS_FLAG}={LOOP_OPTION}".strip()
     if DEVICE_FLAG in flags or THREAD_FLAG in flags:
         return
     import jax

@@ -146,11 +146,24 @@ class Incremental(NamedTuple):
     propose: Callable[[Any, jax.Array, jax.Array, jax.Array, Any], tuple[jax.Array, Any]]
 
 
+def add_at(x: jax.Array, idx: jax.Array, step: jax.Array) -> jax.Array:
+    """``x.at[idx].add(step)`` for a vector ``x``; one index (the paper's proposal) as a dynamic update slice.
+
+    The same addition, but no scatter: XLA:CPU compiles a while loop whose
+    body has no scatter into one kernel (``devices.use_cpu_cores``), where a
+    scatter splits it into an op-by-op dispatch.
+    """
+    if idx.size != 1:
+        return x.at[idx].add(step)
+    at = jnp.reshape(idx, (1,))
+    return jax.lax.dynamic_update_slice(x, jax.lax.dynamic_slice(x, at, (1,)) + jnp.reshape(step, (1,)), at)
+
+
 def full_evaluation(energy: Energy) -> Incremental:
     """The plain path: every proposal re-evaluates ``energy`` from scratch."""
     return Incremental(
         prepare=lambda params, task: (energy(params, task), ()),
-        propose=lambda cache, params, idx, step, task: (energy(params.at[idx].add(step), task), ()),
+        propose=lambda cache, params, idx, step, task: (energy(add_at(params, idx, step), task), ()),
     )
 
 
@@ -226,32 +239,52 @@ def adapt_scale(v_scale: jax.Array, rate: jax.Array, target: float) -> jax.Array
 
 
 def proposal_round(incremental: Incremental, t: jax.Array, task: Any, carry: tuple, draw: tuple) -> tuple:
-    """One round of B proposals ``draw = (idx [B, n], step [B, n], u [B])`` from the same state (``lax.scan`` body).
+    """One round of B proposals ``draw = (r, idx [B, n], step [B, n], u [B])`` from the same state (``lax.scan``
+    body; ``r`` the round's index).
 
     All B are evaluated from ``carry``'s parameters (vmapped, the fast path
     where given); the first one accepted by ``metropolis`` is taken and those
     after it are discarded, uncounted: while rejections dominate, exactly the
-    sequential chain; B = 1 is the sequential chain.  Returns the carry
-    ``(params, E, cache, best_params, best_E)`` and (accepted, worse, worse
-    accepted, proposals counted) of the round.
+    sequential chain; B = 1 is the sequential chain.  The best-so-far is kept
+    as its energy and the round that reached it (-1: none of this epoch's), not
+    as a copy of the parameters (``best_after`` replays the moves).  Returns the
+    carry ``(params, E, cache, best_E, best_round)`` and the round's move (its
+    indices and steps, 0 where none was taken), accepted, worse, worse accepted
+    and proposals counted.
     """
-    params, e, cache, best_params, best_e = carry
-    idx, delta_params, u = draw
+    params, e, cache, best_e, best_round = carry
+    r, idx, delta_params, u = draw
     e_new, cache_new = jax.vmap(lambda i, d: incremental.propose(cache, params, i, d, task))(idx, delta_params)
     delta = e_new - e  # [B]
     accept = metropolis(u, delta, t)
     first = jnp.argmax(accept)  # the first accepted; 0 where none is
     taken = accept[first]
     counted = jnp.arange(accept.shape[0]) <= jnp.where(taken, first, accept.shape[0] - 1)
-    params = params.at[idx[first]].add(jnp.where(taken, delta_params[first], 0.0))
+    move = (idx[first], jnp.where(taken, delta_params[first], 0.0))
+    params = add_at(params, *move)
     e = jnp.where(taken, e_new[first], e)
     cache = jax.tree.map(lambda new, old: jnp.where(taken, new[first], old), cache_new, cache)
     better = e < best_e
-    best_params = jnp.where(better, params, best_params)
     best_e = jnp.where(better, e, best_e)
+    best_round = jnp.where(better, r, best_round)
     worse = delta > 0
-    return (params, e, cache, best_params, best_e), (taken, jnp.sum(worse & counted), taken & worse[first],
-                                                     jnp.sum(counted))
+    return (params, e, cache, best_e, best_round), (move, taken, jnp.sum(worse & counted), taken & worse[first],
+                                                    jnp.sum(counted))
+
+
+def best_after(params: jax.Array, moves: tuple[jax.Array, jax.Array], best_round: jax.Array) -> jax.Array:
+    """The parameters after round ``best_round`` of an epoch that started at ``params``, ``moves`` its rounds'
+    ``(idx [R, n], step [R, n])``: the same additions in the same order (the rounds after it add 0, which
+    changes no parameter but a −0.0's sign), so the best parameters are those the epoch passed through.
+
+    Replaying once per epoch is what lets ``proposal_round`` keep no copy of the best: a copy of the P
+    parameters per proposal was half of an online SA epoch.
+    """
+    def replay(p, move):
+        r, idx, step = move
+        return add_at(p, idx, jnp.where(r <= best_round, step, 0.0)), None
+
+    return jax.lax.scan(replay, params, (jnp.arange(moves[0].shape[0]), *moves))[0]
 
 
 def run_epoch(config: Config, incremental: Incremental, state: ChainState, settings: Settings
@@ -259,12 +292,15 @@ def run_epoch(config: Config, incremental: Incremental, state: ChainState, setti
     """One epoch of one chain: K proposals at the epoch's T in rounds of B (``proposal_round``) (``Kernel.step``)."""
     t = temperature(state.epoch, settings.schedule) * state.t_scale
     b = config.speculative
+    rounds = config.k // b
     epoch_draws = draws(config, jax.random.fold_in(state.key, state.epoch), settings.limits_v * state.v_scale, config.k)
-    epoch_draws = jax.tree.map(lambda x: x.reshape(config.k // b, b, *x.shape[1:]), epoch_draws)  # [K / B, B, ...]
+    epoch_draws = jax.tree.map(lambda x: x.reshape(rounds, b, *x.shape[1:]), epoch_draws)  # [K / B, B, ...]
     e0, cache0 = incremental.prepare(state.params, settings.task)
-    carry = (state.params, e0, cache0, state.best_params, state.best_energy)
+    carry = (state.params, e0, cache0, state.best_energy, jnp.int32(-1))
     round_fn = functools.partial(proposal_round, incremental, t, settings.task)
-    (params, e, _, best_params, best_e), (acc, worse, worse_acc, counted) = jax.lax.scan(round_fn, carry, epoch_draws)
+    (params, e, _, best_e, best_round), (moves, acc, worse, worse_acc, counted) = jax.lax.scan(
+        round_fn, carry, (jnp.arange(rounds, dtype=jnp.int32), *epoch_draws))
+    best_params = jnp.where(best_round >= 0, best_after(state.params, moves, best_round), state.best_params)
     n_acc, n_worse, n_worse_acc, n_counted = (jnp.sum(x, dtype=jnp.int32) for x in (acc, worse, worse_acc, counted))
     v_scale = state.v_scale
     if config.adapt_acceptance > 0:

@@ -64,6 +64,9 @@ NET_JOINTS = ("right_hip_pitch", "right_hip_roll", "left_hip_pitch", "left_hip_r
 SUPPORT_ANKLES = ("left_ankle_pitch", "left_ankle_roll")  # Algorithm 5 drives these
 NET_SLOT = np.array([model.DOF_NAMES.index(n) for n in NET_JOINTS])  # in the 20-vector
 NET_JOINT = np.array([model.JOINT_NAMES.index(n) for n in NET_JOINTS])  # among the 16 joints
+IS_NET_SLOT = np.isin(np.arange(len(model.DOF_NAMES)), NET_SLOT)  # [20]
+NET_OF_SLOT = np.zeros(len(model.DOF_NAMES), int)  # [20]: the network driving each slot (0 where none)
+NET_OF_SLOT[NET_SLOT] = np.arange(len(NET_JOINTS))
 ANKLE_SLOT = np.array([model.DOF_NAMES.index(n) for n in SUPPORT_ANKLES])
 ANKLE_JOINT = np.array([model.JOINT_NAMES.index(n) for n in SUPPORT_ANKLES])
 
@@ -199,7 +202,7 @@ def energy(mlp: MLP, com: Com, params: jax.Array, task: Task) -> jax.Array:
 
 def error_of(com: Com, out: jax.Array, task: Task) -> jax.Array:
     """``energy`` from the eight networks' outputs ``out [8]``."""
-    posture = task.target.at[NET_SLOT].set(out)
+    posture = jnp.where(IS_NET_SLOT, out[NET_OF_SLOT], task.target)  # target.at[NET_SLOT].set(out), no scatter
     cm = jnp.sqrt(jnp.sum((com(posture)[:2] + task.com_offset) ** 2))
     w = task.weights
     return w.alpha * jnp.max(jnp.abs(task.target[NET_SLOT] - out)) + w.beta * cm
@@ -226,8 +229,8 @@ def incremental(mlp: MLP, com: Com) -> sa.Incremental | None:
     def propose(out: jax.Array, params: jax.Array, idx: jax.Array, step: jax.Array, task: Task):
         i = jnp.reshape(idx, ())
         net = i // n
-        theta = jax.lax.dynamic_slice(params, (net * n,), (n,)).at[i - net * n].add(jnp.reshape(step, ()))
-        out = out.at[net].set(_apply_nets(mlp, theta[None], task.x)[0])
+        theta = sa.add_at(jax.lax.dynamic_slice(params, (net * n,), (n,)), i - net * n, step)
+        out = jnp.where(jnp.arange(len(NET_JOINTS)) == net, _apply_nets(mlp, theta[None], task.x)[0], out)
         return error_of(com, out, task), out
 
     return sa.Incremental(prepare=prepare, propose=propose)
