@@ -533,7 +533,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.worker is not None:
         from mjx_biped.engine import devices
 
-        devices.use_cpu_cores()
+        devices.use_cpu_cores(whole_loops=True)  # as the online CLI
         print(json.dumps(worker(KIND[args.worker[0]], int(args.worker[1]), plan)))
         return 0
     kinds = [KIND[k] for k in args.only.split(",")] if args.only else [k for k in KINDS if k.default]

@@ -6,6 +6,7 @@ chunk length serve every test, so the loop compiles once.
 """
 
 import dataclasses
+import os
 import pathlib
 import shutil
 
@@ -17,6 +18,7 @@ import pytest
 from mujoco import mjx
 
 from mjx_biped.cli import online as online_cli
+from mjx_biped.engine import devices
 from mjx_biped.robot import model, motion, perturbation
 from mjx_biped.tasks.online import env, observe, retrain, task, training
 
@@ -297,13 +299,15 @@ def test_incremental_energy_is_the_full_one_to_the_bit(mj_model):
     for a, b in zip(*states):
         np.testing.assert_array_equal(a, b)
     assert int(states[0].accepted.min()) > 0  # the chains moved
-    # An epoch holds no scatter, so XLA:CPU compiles its loops whole, each into one function
-    # (devices.LOOP_OPTION): the program's entry runs no loop op by op.
+    # An epoch holds no scatter, so XLA:CPU can compile its loops whole, each into one function (with
+    # devices.LOOP_OPTION, as the online CLIs run: then the program's entry runs no loop op by op).
     if jax.default_backend() == "cpu":
         one = lambda tree: jax.tree.map(lambda x: x[0], tree)
         compiled = jax.jit(kernel.step).lower(one(state), one(s)).compile().as_text()
-        entry = compiled[compiled.index("\nENTRY"):].split("\n}\n")[0]
-        assert " while(" not in entry and "xla_cpu_small_call" in entry
+        assert "scatter(" not in compiled
+        if devices.LOOP_OPTION in os.environ.get("XLA_FLAGS", ""):
+            entry = compiled[compiled.index("\nENTRY"):].split("\n}\n")[0]
+            assert " while(" not in entry and "xla_cpu_small_call" in entry
 
 
 def test_only_pending_robots_anneal_and_the_batch_is_the_vmapped_one_to_the_bit(loop, mj_model):

@@ -54,7 +54,7 @@ def _config(ns: argparse.Namespace) -> tuple[OnlineConfig, pathlib.Path]:
 @distributed.fail_fast
 def main(argv: list[str] | None = None) -> int:
     ns = parser().parse_args(argv)
-    devices.use_cpu_cores()
+    devices.use_cpu_cores(whole_loops=True)
     try:
         join_cluster(ns, PROG)  # before ``resolve`` starts JAX's backends
         compilation.use_cache()

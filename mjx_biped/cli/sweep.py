@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         from mjx_biped.engine import compilation, devices
 
-        devices.use_cpu_cores()
+        devices.use_cpu_cores(whole_loops=sweep.task == "online")
         join_cluster(ns, PROG)
         compilation.use_cache()
         main_process = distributed.is_main()

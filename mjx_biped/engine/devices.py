@@ -4,8 +4,8 @@ The engine shards chains over all local devices (``sa.make_runner``).  On a
 GPU or TPU host that needs nothing; on a CPU, XLA exposes one device that
 spreads each small operation over its threads, which is slower for this
 workload than one single-threaded device per core (DESIGN.md §4;
-BENCHMARKS.md measures both).  ``use_cpu_cores`` asks XLA for the latter, and for small loops compiled whole
-(``LOOP_OPTION``).
+BENCHMARKS.md measures both).  ``use_cpu_cores`` asks XLA for the latter, and where asked for loops compiled
+whole (``LOOP_OPTION``).
 """
 
 from __future__ import annotations
@@ -17,9 +17,10 @@ DEVICE_FLAG = "--xla_force_host_platform_device_count"
 THREAD_FLAG = "--xla_cpu_multi_thread_eigen"
 OPTIONS_FLAG = "--xla_backend_extra_options"
 # XLA:CPU runs a while loop op by op, one dispatch per operation and iteration, once its body moves more than
-# ~1 KB per iteration; under this threshold it compiles the loop into one function.  An SA epoch (K proposals
-# over 7,368 parameters) is such a loop: compiled whole it runs ~2x faster (BENCHMARKS.md).  A loop holding a
-# scatter, a sort or a custom call is never compiled whole, so the loops that must stay op by op do.
+# 1 KB; under this threshold it compiles the loop into one function.  An online SA epoch (K proposals over 7,368
+# parameters) is such a loop: compiled whole it runs ~2x faster, but it rounds differently in the last bit and
+# compiles longer; the offline engine ran ~7 % slower with it, to the same bits (BENCHMARKS.md).  A loop that
+# holds a scatter, a sort or a custom call is never compiled whole.
 LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold=1000000000"
 
 
@@ -28,18 +29,19 @@ def cpu_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
-def use_cpu_cores(n: int | None = None) -> None:
+def use_cpu_cores(n: int | None = None, whole_loops: bool = False) -> None:
     """Asks JAX for ``n`` (default: all) single-threaded CPU devices (``jax_num_cpu_devices`` and ``XLA_FLAGS``).
 
     Call it before JAX runs its first computation.  If ``XLA_FLAGS`` already
     sets either flag, it is left alone: the environment wins, so
     ``XLA_FLAGS=--xla_force_host_platform_device_count=1`` runs JAX's default
     set-up (one multi-threaded CPU device).  Accelerator devices are unaffected.
-    Loops are compiled whole (``LOOP_OPTION``) unless ``XLA_FLAGS`` sets
-    ``--xla_backend_extra_options`` itself.
+    With ``whole_loops`` (the online CLIs), loops are compiled whole
+    (``LOOP_OPTION``) unless ``XLA_FLAGS`` sets ``--xla_backend_extra_options``
+    itself.
     """
     flags = os.environ.get("XLA_FLAGS", "")
-    if OPTIONS_FLAG not in flags:
+    if whole_loops and OPTIONS_FLAG not in flags:
         flags = os.environ["XLA_FLAGS"] = f"{flags} {OPTIONS_FLAG}={LOOP_OPTION}".strip()
     if DEVICE_FLAG in flags or THREAD_FLAG in flags:
         return

@@ -149,9 +149,9 @@ class Incremental(NamedTuple):
 def add_at(x: jax.Array, idx: jax.Array, step: jax.Array) -> jax.Array:
     """``x.at[idx].add(step)`` for a vector ``x``; one index (the paper's proposal) as a dynamic update slice.
 
-    The same addition, but no scatter: XLA:CPU compiles a while loop whose
-    body has no scatter into one kernel (``devices.use_cpu_cores``), where a
-    scatter splits it into an op-by-op dispatch.
+    The same addition, but no scatter: XLA:CPU can compile a while loop
+    without scatters into one function (``devices.LOOP_OPTION``); a scatter
+    keeps it op by op.
     """
     if idx.size != 1:
         return x.at[idx].add(step)
@@ -296,7 +296,7 @@ def run_epoch(config: Config, incremental: Incremental, state: ChainState, setti
     epoch_draws = draws(config, jax.random.fold_in(state.key, state.epoch), settings.limits_v * state.v_scale, config.k)
     epoch_draws = jax.tree.map(lambda x: x.reshape(rounds, b, *x.shape[1:]), epoch_draws)  # [K / B, B, ...]
     e0, cache0 = incremental.prepare(state.params, settings.task)
-    carry = (state.params, e0, cache0, state.best_energy, jnp.int32(-1))
+    carry = (state.params, e0, cache0, state.best_energy, jnp.full_like(state.epoch, -1))  # like the state (shard_map)
     round_fn = functools.partial(proposal_round, incremental, t, settings.task)
     (params, e, _, best_e, best_round), (moves, acc, worse, worse_acc, counted) = jax.lax.scan(
         round_fn, carry, (jnp.arange(rounds, dtype=jnp.int32), *epoch_draws))
