@@ -85,10 +85,12 @@ class Controller:
       sa_group: Algorithm 3 runs the robots that anneal in a cycle in full
         vmapped groups of this many lanes, the rest one by one
         (``env.learn_pending``).  1 is fastest where few anneal at once (a
-        single run); 8 where many do (a sweep's lanes: 1.9x at 192 robots all
-        annealing).  Groups of 4, 8, 16 and 32 gave the bits of 1 (tested for
-        4; 50 cycles of 192 robots for the others), but XLA may round another
-        batch size differently.
+        single run, a sweep's lanes); more where many do (1.9x for 8 at 192
+        robots all annealing, before loops were compiled whole).  Op by op,
+        groups of 4, 8, 16 and 32 gave the bits of 1 (tested for 4); with the
+        online CLIs' ``devices.LOOP_OPTION`` a robot alone is compiled whole
+        and a group is not, so they round differently and with more than 1 a
+        robot's result depends on which others anneal with it.
       buffer_size: Algorithm 4 pairs kept per robot (a ring).
       height_drop: a root this far (m) below its start has fallen.
       min_support_load: share of the body weight below which the left foot has lost contact.
