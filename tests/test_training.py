@@ -107,6 +107,24 @@ def test_one_device_gives_the_same_run_as_two(full_run, tmp_path):
         states_equal(ckpt.restore(training.abstract_state(cfg)), ours.state)
 
 
+def test_use_cpu_cores_compiles_loops_whole_only_where_asked():
+    """``devices.LOOP_OPTION`` comes with the devices' flags, for ``whole_loops`` only (the online CLIs); backend
+    options or device flags of the caller's own in ``XLA_FLAGS`` win."""
+    code = ("import os, sys; from mjx_biped.engine import devices; "
+            "devices.use_cpu_cores(whole_loops=sys.argv[1] == 'yes'); print(os.environ.get('XLA_FLAGS', ''))")
+
+    def flags(whole: bool, own: str | None = None) -> str:
+        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"} | ({"XLA_FLAGS": own} if own else {})
+        return subprocess.run([sys.executable, "-c", code, "yes" if whole else "no"], env=env, check=True,
+                              capture_output=True, text=True, timeout=120).stdout.strip()
+
+    assert devices.LOOP_OPTION in flags(True) and devices.THREAD_FLAG in flags(True)
+    assert devices.OPTIONS_FLAG not in flags(False) and devices.THREAD_FLAG in flags(False)
+    own = f"{devices.OPTIONS_FLAG}=xla_cpu_small_while_loop_byte_threshold=1024"
+    assert flags(True, own) == f"{own} {devices.THREAD_FLAG}=false"
+    assert flags(True, f"{devices.DEVICE_FLAG}=1") == f"{devices.DEVICE_FLAG}=1"
+
+
 def test_load_controllers_returns_the_best_networks(full_run, task_fns):
     task, energy, _ = task_fns
     ctrl = training.load_controllers(full_run.run_dir)

@@ -36,13 +36,12 @@ def use_cpu_cores(n: int | None = None, whole_loops: bool = False) -> None:
     sets either flag, it is left alone: the environment wins, so
     ``XLA_FLAGS=--xla_force_host_platform_device_count=1`` runs JAX's default
     set-up (one multi-threaded CPU device).  Accelerator devices are unaffected.
-    With ``whole_loops`` (the online CLIs), loops are compiled whole
-    (``LOOP_OPTION``) unless ``XLA_FLAGS`` sets ``--xla_backend_extra_options``
-    itself.
+    With ``whole_loops`` (the online CLIs), loops are also compiled whole
+    (``LOOP_OPTION``), unless ``XLA_FLAGS`` sets ``--xla_backend_extra_options``
+    itself; like the devices, only by the first call (a process that inherits
+    the flags, e.g. from a test session, keeps its parent's).
     """
     flags = os.environ.get("XLA_FLAGS", "")
-    if whole_loops and OPTIONS_FLAG not in flags:
-        flags = os.environ["XLA_FLAGS"] = f"{flags} {OPTIONS_FLAG}={LOOP_OPTION}".strip()
     if DEVICE_FLAG in flags or THREAD_FLAG in flags:
         return
     import jax
@@ -52,4 +51,5 @@ def use_cpu_cores(n: int | None = None, whole_loops: bool = False) -> None:
     except RuntimeError:  # raised once the backends are up: too late for either setting
         warnings.warn("JAX is already initialised: use_cpu_cores() has no effect", stacklevel=2)
         return
-    os.environ["XLA_FLAGS"] = f"{flags} {THREAD_FLAG}=false".strip()
+    loops = f" {OPTIONS_FLAG}={LOOP_OPTION}" if whole_loops and OPTIONS_FLAG not in flags else ""
+    os.environ["XLA_FLAGS"] = f"{flags} {THREAD_FLAG}=false{loops}".strip()
