@@ -28,7 +28,7 @@ from common import code_version, cpu_model, publish
 
 START, END = "<!-- sa-epoch:start -->", "<!-- sa-epoch:end -->"
 REPEATS = 7
-VARIANTS = {"whole (the default)": LOOP_OPTION, "op by op (XLA's default)": "xla_cpu_small_while_loop_byte_threshold=1024"}
+VARIANTS = {"whole (the online CLIs)": LOOP_OPTION, "op by op (XLA's default)": "xla_cpu_small_while_loop_byte_threshold=1024"}
 
 
 def measure(epochs: int) -> dict:
