@@ -85,8 +85,8 @@ class Controller:
       sa_group: Algorithm 3 runs the robots that anneal in a cycle in full
         vmapped groups of this many lanes, the rest one by one
         (``env.learn_pending``).  1 is fastest where few anneal at once (a
-        single run, a sweep's lanes); more where many do (1.9x for 8 at 192
-        robots all annealing, before loops were compiled whole).  Op by op,
+        single run); 8 in a sweep's 192 lanes (the envelope: 14 min 27 s
+        against 16 min 44 s with 1).  Op by op,
         groups of 4, 8, 16 and 32 gave the bits of 1 (tested for 4); with the
         online CLIs' ``devices.LOOP_OPTION`` a robot alone is compiled whole
         and a group is not, so they round differently and with more than 1 a
