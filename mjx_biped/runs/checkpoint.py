@@ -22,7 +22,6 @@ from typing import Any
 
 import jax
 import numpy as np
-import orbax.checkpoint as ocp
 
 
 class CheckpointError(ValueError):
@@ -63,6 +62,13 @@ def _saved(x):
     return x
 
 
+def orbax():
+    """``orbax.checkpoint``, imported on first use: ~1 s that a run spends while its first chunk compiles."""
+    import orbax.checkpoint
+
+    return orbax.checkpoint
+
+
 class Checkpoints:
     """A directory of orbax checkpoints, one per saved step.
 
@@ -77,6 +83,7 @@ class Checkpoints:
         self.directory = pathlib.Path(directory).absolute()
         if not create and not self.directory.is_dir():
             raise CheckpointError(f"no checkpoint directory {self.directory}")
+        ocp = orbax()
         self._manager = ocp.CheckpointManager(
             self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=create))
 
@@ -88,7 +95,7 @@ class Checkpoints:
         """
         if step in self._manager.all_steps():
             self._manager.delete(step)
-        self._manager.save(step, args=ocp.args.StandardSave(jax.tree.map(_saved, to_disk(state))), force=True)
+        self._manager.save(step, args=orbax().args.StandardSave(jax.tree.map(_saved, to_disk(state))), force=True)
         self._manager.wait_until_finished()
 
     def latest_step(self) -> int | None:
@@ -133,7 +140,7 @@ class Checkpoints:
         disk = to_disk(abstract_state)
         target = {name: np.zeros(x.shape, x.dtype) for name, x in disk.items()}
         try:
-            loaded = self._manager.restore(step, args=ocp.args.StandardRestore(target))
+            loaded = self._manager.restore(step, args=orbax().args.StandardRestore(target))
         except Exception as err:  # orbax raises many types for damaged files
             first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
             raise _Unreadable(f"checkpoint {step} in {self.directory} is unreadable: {first[:300]}") from None

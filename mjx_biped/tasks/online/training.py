@@ -35,7 +35,7 @@ import numpy as np
 from mjx_biped.engine import distributed, sa
 from mjx_biped.engine.keys import chain_keys
 from mjx_biped.robot import model
-from mjx_biped.runs import formats, loop, resources, rundir
+from mjx_biped.runs import checkpoint, formats, loop, resources, rundir
 from mjx_biped.runs.fields import ConfigError
 from mjx_biped.tasks.online import env, physics, task
 from mjx_biped.tasks.online.config import DT, OnlineConfig
@@ -186,6 +186,7 @@ def run(config: OnlineConfig, run_dir: str | pathlib.Path, resume: bool = False,
                     done=int(np.sum(status == task.Verdict.COMPLETED)))
 
     if ahead is not None:
+        checkpoint.orbax()  # imported while the chunk compiles
         compiling.result()  # its errors are the loop's
         ahead.shutdown()
     t_start = time.perf_counter()
