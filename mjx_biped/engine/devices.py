@@ -4,8 +4,8 @@ The engine shards chains over all local devices (``sa.make_runner``).  On a
 GPU or TPU host that needs nothing; on a CPU, XLA exposes one device that
 spreads each small operation over its threads, which is slower for this
 workload than one single-threaded device per core (DESIGN.md §4;
-BENCHMARKS.md measures both).  ``use_cpu_cores`` asks XLA for the latter, and where asked for loops compiled
-whole (``LOOP_OPTION``).
+BENCHMARKS.md measures both).  ``use_cpu_cores`` asks XLA for the latter and,
+where asked, for loops compiled whole (``LOOP_OPTION``).
 """
 
 from __future__ import annotations

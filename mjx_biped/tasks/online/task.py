@@ -86,11 +86,11 @@ class Controller:
         vmapped groups of this many lanes, the rest one by one
         (``env.learn_pending``).  1 is fastest where few anneal at once (a
         single run); 8 in a sweep's 192 lanes (the envelope: 14 min 27 s
-        against 16 min 44 s with 1).  Op by op,
-        groups of 4, 8, 16 and 32 gave the bits of 1 (tested for 4); with the
-        online CLIs' ``devices.LOOP_OPTION`` a robot alone is compiled whole
-        and a group is not, so they round differently and with more than 1 a
-        robot's result depends on which others anneal with it.
+        against 16 min 44 s with 1).  Op by op, groups of 4, 8, 16 and 32
+        gave the bits of 1 (tested for 4); with the online CLIs'
+        ``devices.LOOP_OPTION`` a robot alone is compiled whole and a group is
+        not, so they round differently: with more than 1, a robot's result
+        depends on which others anneal with it.
       buffer_size: Algorithm 4 pairs kept per robot (a ring).
       height_drop: a root this far (m) below its start has fallen.
       min_support_load: share of the body weight below which the left foot has lost contact.
