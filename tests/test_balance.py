@@ -262,8 +262,10 @@ def test_the_lean_step_reaches_the_first_stable_position_search():
                                             CONFIG.chains, axis=0))
 
 
-def test_incremental_energy_is_the_full_one_to_the_bit(mj_model):
-    """One-weight proposals re-evaluate one network (``task.incremental``): the same energies, the same chains."""
+def test_incremental_energy_is_the_full_one_up_to_rounding(mj_model):
+    """One-weight proposals update one network by rank 1 (``task.incremental``): the full energies up to
+    rounding, for every kind of weight and after a chain of moves; an annealed chain's energies are those of its
+    parameters."""
     import functools
 
     from mjx_biped.engine import sa
@@ -279,26 +281,38 @@ def test_incremental_energy_is_the_full_one_to_the_bit(mj_model):
     t = task.Task(x=x, target=jnp.zeros((4, 20)).at[:, 1].set(0.3), com_offset=jnp.zeros((4, 2)),
                   weights=settings.task)
     params = jax.random.uniform(key, (4, c.n_params), minval=-0.1, maxval=0.1)
+    close = functools.partial(np.testing.assert_allclose, rtol=2e-6, atol=2e-7)
+    # Random proposals from each robot's parameters, and every kind of weight (W1, b1, W2, b2) of network 3 moved
+    # one after another, each from the cache the one before left.
     idx = jax.random.randint(key, (4, 64, 1), 0, c.n_params)
     step = jax.random.uniform(key, (4, 64, 1), minval=-0.05, maxval=0.05)
     e_full = jax.jit(jax.vmap(jax.vmap(lambda p, i, s, tt: full(p.at[i].add(s), tt), (None, 0, 0, None))))(
         params, idx, step, t)
     e_inc = jax.jit(jax.vmap(lambda p, i, s, tt: jax.vmap(
         lambda i1, s1: inc.propose(inc.prepare(p, tt)[1], p, i1, s1, tt)[0])(i, s)))(params, idx, step, t)
-    np.testing.assert_array_equal(e_inc, e_full)
-    # The kernel's chains, with and without it (the learning trajectory of Algorithm 3's inner loop).
+    close(e_inc, e_full)
+    n_in, hid, _ = c.mlp.sizes
+    p0, t0 = params[0], jax.tree.map(lambda a: a[0], t)
+    p, cache = p0, inc.prepare(p0, t0)[1]
+    for local in (5 * hid + 7, n_in * hid + 7, (n_in + 1) * hid + 7, c.mlp.n_params - 1, 2 * hid + 7):
+        i = jnp.array([3 * c.mlp.n_params + local])
+        e, cache = jax.jit(inc.propose)(cache, p, i, jnp.array([0.2]), t0)
+        p = p.at[i].add(0.2)
+        e_ref, ref = inc.prepare(p, t0)
+        close(e, e_ref)
+        for got, want in zip(cache, ref):
+            close(got, want)
+    # The kernel's chains: annealed with the rank-1 updates, their energies are those of their parameters.
     s = settings._replace(task=t)
-    states = []
-    for incremental in (None, inc):
-        kernel = sa.make_kernel(sa.Config(n_params=c.n_params, k=c.k), full, incremental)
-        state = jax.vmap(kernel.init)(jax.random.split(key, 4), params, s)
-        step_fn = jax.jit(jax.vmap(lambda st, se: kernel.step(st, se)[0]))
-        for _ in range(6):
-            state = step_fn(state, s)
-        states.append(state._replace(key=jax.random.key_data(state.key)))
-    for a, b in zip(*states):
-        np.testing.assert_array_equal(a, b)
-    assert int(states[0].accepted.min()) > 0  # the chains moved
+    kernel = sa.make_kernel(sa.Config(n_params=c.n_params, k=c.k), full, inc)
+    state = jax.vmap(kernel.init)(jax.random.split(key, 4), params, s)
+    step_fn = jax.jit(jax.vmap(lambda st, se: kernel.step(st, se)[0]))
+    for _ in range(6):
+        state = step_fn(state, s)
+    assert int(state.accepted.min()) > 0  # the chains moved
+    close(state.energy, jax.vmap(full)(state.params, t))
+    close(state.best_energy, jax.vmap(full)(state.best_params, t))
+    assert np.all(state.best_energy <= state.energy)
     # An epoch holds no scatter, so XLA:CPU can compile its loops whole, each into one function (with
     # devices.LOOP_OPTION, as the online CLIs run: then the program's entry runs no loop op by op).
     if jax.default_backend() == "cpu":

@@ -177,22 +177,28 @@ def _apply_nets(mlp: MLP, nets: jax.Array, x: jax.Array) -> jax.Array:
 
     With one hidden layer the sums run input by input as elementwise adds, so a
     network's output rounds the same whatever k is (a dot's reduction order
-    depends on its shape): ``incremental``'s one network agrees with
-    ``outputs``' eight to the bit.
+    depends on its shape).
     """
     if len(mlp.sizes) != 3:
         return jax.vmap(mlp.apply, in_axes=(0, None), out_axes=-1)(nets, x)[..., 0, :]
+    return _output(mlp, nets, jnp.tanh(_hidden(mlp, nets, x)))
+
+
+def _hidden(mlp: MLP, nets: jax.Array, x: jax.Array) -> jax.Array:
+    """The hidden pre-activations ``z [..., k, H]`` of one-hidden-layer networks ``nets [k, n]``."""
     n_in, hid, _ = mlp.sizes
-    k = nets.shape[0]
-    w1 = nets[:, :n_in * hid].reshape(k, n_in, hid)
-    at = n_in * hid
-    z = nets[:, at:at + hid]  # b1 [k, H]
+    w1 = nets[:, :n_in * hid].reshape(nets.shape[0], n_in, hid)
+    z = nets[:, n_in * hid:(n_in + 1) * hid]  # b1 [k, H]
     for i in range(n_in):
         z = z + x[..., i, None, None] * w1[:, i]  # [..., k, H]
-    h = jnp.tanh(z)
-    at += hid
-    out = nets[:, at + hid]  # b2 [k]
-    for j in range(hid):
+    return z
+
+
+def _output(mlp: MLP, nets: jax.Array, h: jax.Array) -> jax.Array:
+    """The outputs ``[..., k]`` of the hidden activations ``h = tanh(z) [..., k, H]``."""
+    at = (mlp.sizes[0] + 1) * mlp.sizes[1]
+    out = nets[:, at + mlp.sizes[1]]  # b2 [k]
+    for j in range(mlp.sizes[1]):
         out = out + h[..., j] * nets[:, at + j]
     return out
 
@@ -211,29 +217,51 @@ def error_of(com: Com, out: jax.Array, task: Task) -> jax.Array:
 
 
 def incremental(mlp: MLP, com: Com) -> sa.Incremental | None:
-    """``energy`` for one-weight proposals (``sa.Incremental``), re-evaluating only the network that changes.
+    """``energy`` for one-weight proposals (``sa.Incremental``) as a rank-1 update of one network, in O(1).
 
-    The cache is the eight outputs ``[8]`` of the epoch's current parameters; a
-    proposal to weight ``idx`` runs network ``idx // n`` alone on its own
-    ``n`` parameters (the other seven outputs come from the cache), so neither
-    the 8·n-parameter vector nor the other networks are touched.  Each output
-    is computed as ``outputs`` computes it, so the energy is ``energy``'s to the
-    bit.  None (every proposal evaluates ``energy``) for deeper networks.
+    The cache is the eight networks' hidden pre-activations ``z [8, H]``,
+    second-layer weights ``W2 [8, H]`` and outputs ``[8]`` at the epoch's start
+    (``prepare``, computed as ``outputs`` computes them) and after each accepted
+    proposal.  A proposal moves one weight of network ``idx // n``: a
+    first-layer weight W1[i, j] or bias b1[j] moves ``z_j`` by ``x_i·step`` (or
+    ``step``) and the output by ``W2[j]·(tanh(z_j') − tanh(z_j))``; a
+    second-layer weight W2[j] or the bias b2 moves the output by
+    ``step·tanh(z_j)`` (or ``step``), as ``MLP.perturb`` does offline.  Exact
+    up to rounding: within an epoch the carried energy drifts from ``energy``
+    of the parameters by a few ulp per accepted move, and each epoch starts
+    again from ``prepare``.  A proposal reads the cache alone, never the
+    parameters, so that the epoch's loop updates them in place.  None (every
+    proposal evaluates ``energy``) for deeper networks.
     """
     if len(mlp.sizes) != 3:
         return None
-    n = mlp.n_params
+    n_in, hid, _ = mlp.sizes
+    n, n_w1, n_l1 = mlp.n_params, n_in * hid, (n_in + 1) * hid
+    nets = len(NET_JOINTS)
+    Cache = tuple[jax.Array, jax.Array, jax.Array]
 
-    def prepare(params: jax.Array, task: Task) -> tuple[jax.Array, jax.Array]:
-        out = outputs(mlp, params, task.x)
-        return error_of(com, out, task), out
+    def prepare(params: jax.Array, task: Task) -> tuple[jax.Array, Cache]:
+        w = params.reshape(nets, n)
+        z = _hidden(mlp, w, task.x)
+        out = _output(mlp, w, jnp.tanh(z))
+        return error_of(com, out, task), (z, w[:, n_l1:n_l1 + hid], out)
 
-    def propose(out: jax.Array, params: jax.Array, idx: jax.Array, step: jax.Array, task: Task):
-        i = jnp.reshape(idx, ())
-        net = i // n
-        theta = sa.add_at(jax.lax.dynamic_slice(params, (net * n,), (n,)), i - net * n, step)
-        out = jnp.where(jnp.arange(len(NET_JOINTS)) == net, _apply_nets(mlp, theta[None], task.x)[0], out)
-        return error_of(com, out, task), out
+    def propose(cache: Cache, params: jax.Array, idx: jax.Array, step: jax.Array, task: Task):
+        z, w2, out = cache
+        i, step = jnp.reshape(idx, ()), jnp.reshape(step, ())
+        net, at = i // n, i % n
+        first = at < n_l1  # W1 or b1: a hidden unit moves
+        j = jnp.where(at < n_w1, at % hid, jnp.where(first, at - n_w1, jnp.minimum(at - n_l1, hid - 1)))
+        x_i = jnp.where(at < n_w1, task.x[jnp.minimum(at // hid, n_in - 1)], 1.0)
+        z_j, w2_j = z[net, j], w2[net, j]
+        h_j = jnp.tanh(z_j)
+        dz = jnp.where(first, x_i * step, 0.0)
+        d_out = jnp.where(first, w2_j * (jnp.tanh(z_j + dz) - h_j), step * jnp.where(at == n - 1, 1.0, h_j))
+        unit = (jnp.arange(nets) == net)[:, None] & (jnp.arange(hid) == j)
+        z = jnp.where(unit, z + dz, z)
+        w2 = jnp.where(unit & ~first & (at < n - 1), w2 + step, w2)
+        out = jnp.where(jnp.arange(nets) == net, out + d_out, out)
+        return error_of(com, out, task), (z, w2, out)
 
     return sa.Incremental(prepare=prepare, propose=propose)
 
