@@ -6,7 +6,6 @@ chunk length serve every test, so the loop compiles once.
 """
 
 import dataclasses
-import os
 import pathlib
 import shutil
 
@@ -319,7 +318,7 @@ def test_incremental_energy_is_the_full_one_up_to_rounding(mj_model):
         one = lambda tree: jax.tree.map(lambda x: x[0], tree)
         compiled = jax.jit(kernel.step).lower(one(state), one(s)).compile().as_text()
         assert "scatter(" not in compiled
-        if devices.LOOP_OPTION in os.environ.get("XLA_FLAGS", ""):
+        if devices.whole_loops():
             entry = compiled[compiled.index("\nENTRY"):].split("\n}\n")[0]
             assert " while(" not in entry and "xla_cpu_small_call" in entry
 

@@ -29,6 +29,11 @@ def cpu_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
+def whole_loops() -> bool:
+    """Whether this process's XLA compiles loops whole (``LOOP_OPTION`` in ``XLA_FLAGS``)."""
+    return LOOP_OPTION in os.environ.get("XLA_FLAGS", "")
+
+
 def use_cpu_cores(n: int | None = None, whole_loops: bool = False) -> None:
     """Asks JAX for ``n`` (default: all) single-threaded CPU devices (``jax_num_cpu_devices`` and ``XLA_FLAGS``).
 

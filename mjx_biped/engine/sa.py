@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mjx_biped.engine import runner
+from mjx_biped.engine import devices, runner
 from mjx_biped.engine.keys import PROBE_TAG
 from mjx_biped.engine.keys import chain_keys as chain_keys  # sa.chain_keys, as before engine.keys
 from mjx_biped.engine.schedule import Schedule, temperature
@@ -151,12 +151,43 @@ def add_at(x: jax.Array, idx: jax.Array, step: jax.Array) -> jax.Array:
 
     The same addition, but no scatter: XLA:CPU can compile a while loop
     without scatters into one function (``devices.LOOP_OPTION``); a scatter
-    keeps it op by op.
+    keeps it op by op.  Batched (``vmap``), a scatter unless loops are compiled
+    whole (``_add_one``).
     """
     if idx.size != 1:
         return x.at[idx].add(step)
-    at = jnp.reshape(idx, (1,))
-    return jax.lax.dynamic_update_slice(x, jax.lax.dynamic_slice(x, at, (1,)) + jnp.reshape(step, (1,)), at)
+    return _add_one(x, jnp.reshape(idx, (1,)), jnp.reshape(step, (1,)).astype(x.dtype))
+
+
+LANES = 16  # where loops are compiled whole, batches of at most this many lanes add lane by lane (``_add_one``)
+
+
+@jax.custom_batching.custom_vmap
+def _add_one(x: jax.Array, at: jax.Array, step: jax.Array) -> jax.Array:
+    """``x.at[at].add(step)``, ``at`` and ``step`` ``[1]``."""
+    return jax.lax.dynamic_update_slice(x, jax.lax.dynamic_slice(x, at, (1,)) + step, at)
+
+
+@_add_one.def_vmap
+def _add_one_batched(size: int, batched: list[bool], x: jax.Array, at: jax.Array, step: jax.Array):
+    """``_add_one`` over ``size`` lanes: where XLA compiles loops whole (``devices.whole_loops``), a dynamic
+    update slice per lane (batched, one would be a scatter, which keeps the loop op by op: a group of robots'
+    SA epoch); else, or over more than ``LANES`` lanes, one scatter (op by op, one dispatch rather than one per
+    lane).  The same additions either way.
+
+    A batch of one is the unbatched call, so that an enclosing ``vmap`` (a
+    group of robots around an epoch's vmap of one proposal) batches it again
+    here.
+    """
+    x, at, step = (a if b else jnp.broadcast_to(a, (size, *a.shape)) for a, b in zip((x, at, step), batched))
+    if size > LANES or not devices.whole_loops():
+        return x.at[jnp.arange(size), at[:, 0]].add(step[:, 0]), True
+    if size == 1:
+        return _add_one(x[0], at[0], step[0])[None], True
+    for lane in range(size):
+        start = (jnp.int32(lane), at[lane, 0].astype(jnp.int32))
+        x = jax.lax.dynamic_update_slice(x, jax.lax.dynamic_slice(x, start, (1, 1)) + step[lane, 0], start)
+    return x, True
 
 
 def full_evaluation(energy: Energy) -> Incremental:
