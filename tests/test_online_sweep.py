@@ -161,7 +161,7 @@ def test_shipped_online_sweep_files():
     assert envelope.task == paper.task == "online"
     assert all(c.physics == "native" for c in (*envelope.configs, *paper.configs))
     # Per raise, tilt 0 to its first failing angle in 0.5 deg steps x mass 0-4 kg in 1 kg steps; the flat-floor
-    # mass axis on to its first failing mass.
+    # mass axis on to its first failing mass in 1 kg steps.
     for raise_, last_tilt, last_mass in (("frontal", 3.5, 28.0), ("sagittal", 2.0, 20.0)):
         cfgs = [c for c in envelope.configs if c.motion == raise_]
         tilts = sorted({c.tilt_deg for c in cfgs})
@@ -169,7 +169,8 @@ def test_shipped_online_sweep_files():
         for t in tilts:
             masses = sorted(c.added_mass for c in cfgs if c.tilt_deg == t and c.added_mass <= 4)
             assert masses == [0.0, 1.0, 2.0, 3.0, 4.0], (raise_, t)
-        assert max(c.added_mass for c in cfgs if c.tilt_deg == 0) == last_mass, raise_
+        flat = sorted(c.added_mass for c in cfgs if c.tilt_deg == 0)
+        assert flat[-1] == last_mass and max(np.diff(flat)) <= 1, raise_
     assert all(c.stall_cycles == 1000 for c in envelope.configs) and envelope.lanes
     assert {c.motion for c in envelope.configs} == {c.motion for c in paper.configs} == {"frontal", "sagittal"}
     assert min(c.chains for c in envelope.configs) >= 16 and min(c.chains for c in paper.configs) >= 64
