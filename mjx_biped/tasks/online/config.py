@@ -57,10 +57,8 @@ class OnlineConfig(JsonConfig):
                                    "anneals) before the robot is judged stalled; 0 = never, the paper's rule")
     sa_group: int = param(1, group="controller", low=1, high=4096, identity=False,
                           help="Algorithm 3 anneals the robots whose target is pending in full vmapped groups of "
-                               "this many, the rest one by one (faster where many anneal at once; op by op the bits "
-                               "of 1 wherever measured, but the online CLIs compile a lone robot's SA whole and a "
-                               "group's not, so with more than 1 a robot's bits depend on which others anneal with "
-                               "it)")
+                               "this many, the rest one by one (faster where many anneal at once; the same bits as 1 "
+                               "wherever measured)")
     t0: float = like(RunConfig, "t0", 1e-3)
     delta_t: float = like(RunConfig, "delta_t", 0.85, help="cooling factor in (0, 1]")
     temp_var: int = like(RunConfig, "temp_var", 5, help="SA epochs between coolings")

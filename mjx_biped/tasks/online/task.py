@@ -84,13 +84,12 @@ class Controller:
         ``env.make`` runs more than one block per device on one device: two hang).
       sa_group: Algorithm 3 runs the robots that anneal in a cycle in full
         vmapped groups of this many lanes, the rest one by one
-        (``env.learn_pending``).  1 is fastest where few anneal at once (a
-        single run); 8 in a sweep's 192 lanes (the envelope: 14 min 27 s
-        against 16 min 44 s with 1).  Op by op, groups of 4, 8, 16 and 32
-        gave the bits of 1 (tested for 4); with the online CLIs'
-        ``devices.LOOP_OPTION`` a robot alone is compiled whole and a group is
-        not, so they round differently: with more than 1, a robot's result
-        depends on which others anneal with it.
+        (``env.learn_pending``).  1 is as fast where few anneal at once (a
+        single run); 8 in a sweep's 192 lanes (the envelope: 11 min 2 s
+        against 11 min 47 s with 1).  The bits are those of 1: op by op
+        (tested for 4), and with the online CLIs' ``devices.LOOP_OPTION``,
+        where a group of at most ``sa.LANES`` is compiled whole as a robot
+        alone is (the default job and the envelope: the same files).
       buffer_size: Algorithm 4 pairs kept per robot (a ring).
       height_drop: a root this far (m) below its start has fallen.
       min_support_load: share of the body weight below which the left foot has lost contact.
