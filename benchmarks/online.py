@@ -414,17 +414,22 @@ TARGETS = (("native-loop", 64, 0.7), ("native-loop", 12, 0.5))  # (kind, robots,
 
 
 def target_verdict(results: list[dict]) -> list[str]:
-    """The issue's targets: the native loop against bare native; the MJX loop against bare MJX."""
+    """The issue's targets in this window: the native loop against bare native; the MJX loop against bare MJX.
+
+    The window is the worst case (every robot annealing its first targets, Δc = 0.0005); the targets are set
+    "as in the default job", which ``benchmarks/job.py`` measures.
+    """
     ok = {(r["kind"], r["robots"]): r for r in results if "rates" in r}
     lines = []
     for kind, robots, least in TARGETS:
         r = ok.get((kind, robots))
         got = "not measured" if r is None else f"{ratio(r):.2f}x" + (" — met" if ratio(r) >= least else " — **NOT met**")
-        lines.append(f"- target: {KIND[kind].label} at {robots} robots >= {least:g}x bare native: {got}")
+        lines.append(f"- in this window (the worst case; the default job: `benchmarks/job.py`): {KIND[kind].label} "
+                     f"at {robots} robots against the target of {least:g}x bare native: {got}")
     for robots in sorted({n for _, n in ok}):
         if ("loop", robots) in ok and ("mjx", robots) in ok:
             v = statistics.median(ok[("loop", robots)]["rates"]) / statistics.median(ok[("mjx", robots)]["rates"])
-            lines.append(f"- target: MJX loop at {robots} robots >= 0.8x bare MJX: {v:.2f}x"
+            lines.append(f"- in this window: MJX loop at {robots} robots against the target of 0.8x bare MJX: {v:.2f}x"
                          + (" — met" if v >= 0.8 else " — **NOT met**"))
     return lines
 

@@ -6,8 +6,11 @@ chunk length serve every test, so the loop compiles once.
 """
 
 import dataclasses
+import os
 import pathlib
 import shutil
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -321,6 +324,48 @@ def test_incremental_energy_is_the_full_one_up_to_rounding(mj_model):
         if devices.whole_loops():
             entry = compiled[compiled.index("\nENTRY"):].split("\n}\n")[0]
             assert " while(" not in entry and "xla_cpu_small_call" in entry
+
+
+GROUP_WHOLE = """
+import jax, numpy as np
+from mjx_biped.engine import devices
+from mjx_biped.robot import model
+from mjx_biped.tasks.online import env, training
+assert devices.whole_loops()
+config = training.OnlineConfig(chains=4, tilt_deg=0.0, added_mass=0.0, physics="native").resolved()
+e = env.Env.of(config.controller, model.load())
+settings = training.batch_settings(config)
+robots = jax.jit(jax.vmap(e.init))(training.robot_keys(config.seed, 4), settings)
+tasks = jax.jit(jax.vmap(e.sense))(robots, settings).task
+
+def anneal(chain, t, s):
+    s = s.sa._replace(task=t)
+    return jax.lax.fori_loop(0, 10, lambda i, c: e.kernel.step(c, s)[0], chain)
+
+args = (robots.chain, tasks, settings)
+group, lone = jax.jit(jax.vmap(anneal)), jax.jit(anneal)
+hlo = group.lower(*args).compile().as_text()
+entry = hlo[hlo.index("\\nENTRY"):].split("\\n}\\n")[0]
+assert "scatter(" not in hlo and " while(" not in entry, "a group's SA epochs are not compiled whole"
+data = lambda c: jax.tree.leaves(c._replace(key=jax.random.key_data(c.key)))
+out = group(*args)
+assert int(out.accepted.min()) > 0
+for i in range(4):
+    for a, b in zip(data(jax.tree.map(lambda x: x[i], out)), data(lone(*jax.tree.map(lambda x: x[i], args)))):
+        np.testing.assert_array_equal(a, b)
+print("same")
+"""
+
+
+def test_a_group_anneals_compiled_whole_as_each_robot_alone_under_the_loop_option():
+    """With the online CLIs' ``devices.LOOP_OPTION`` (in a process of its own: XLA reads its flags once), a vmapped
+    group's SA epochs hold no scatter and compile whole (``sa.add_at`` lane by lane), and every robot of the group
+    anneals to the bit as it does alone (``Controller.sa_group``)."""
+    flags = f"--xla_force_host_platform_device_count=1 {devices.THREAD_FLAG}=false " \
+            f"{devices.OPTIONS_FLAG}={devices.LOOP_OPTION}"
+    out = subprocess.run([sys.executable, "-c", GROUP_WHOLE], capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "XLA_FLAGS": flags})
+    assert out.returncode == 0 and out.stdout.strip().endswith("same"), out.stderr[-3000:]
 
 
 def test_only_pending_robots_anneal_and_the_batch_is_the_vmapped_one_to_the_bit(loop, mj_model):
