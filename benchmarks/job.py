@@ -44,6 +44,7 @@ TARGETS = {("native", 12): 0.5, ("native", 64): 0.7}  # issue 9: the loop with S
 MJX_TARGET = 0.8  # issue 9: the MJX loop against bare MJX, same solver settings
 BARE_STEPS = 1000  # steps per call of the bare physics
 BARE_REPEAT_S = 2.0
+TIMEOUT_S = 1800  # per row (its process is killed past it: a hang)
 
 
 class BareMjx:
@@ -52,7 +53,9 @@ class BareMjx:
     def __init__(self, m, robots: int, ctrl, block: int):
         import jax
 
-        self.fn, self.start, _ = bare_mjx(m, ctrl, robots, block)
+        # As the loop (``env.make``): on a CPU, more than one block per device runs on one device (two hang).
+        crowded = jax.default_backend() == "cpu" and robots > block * len(jax.local_devices()) > block
+        self.fn, self.start, _ = bare_mjx(m, ctrl, robots, block, max_devices=1 if crowded else None)
         self.steps = robots * ctrl.shape[0]
         jax.block_until_ready(self.fn(self.start))  # the compile
 
@@ -110,7 +113,7 @@ def child(robots: int, physics: str) -> dict:
             "devices.use_cpu_cores(whole_loops=True); import job, json; "
             "print(json.dumps(job.measure(int(sys.argv[2]), sys.argv[3])))")
     out = subprocess.run([sys.executable, "-c", code, os.path.dirname(os.path.abspath(__file__)), str(robots), physics],
-                         check=True, capture_output=True, text=True).stdout
+                         check=True, capture_output=True, text=True, timeout=TIMEOUT_S).stdout
     return json.loads(out.strip().splitlines()[-1])
 
 

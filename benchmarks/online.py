@@ -156,8 +156,9 @@ class Native:
 
 # --- One configuration, in its own process -----------------------------------------------------
 
-def bare_mjx(m, ctrl, robots: int, block: int):
-    """``fn(d0) -> d``: ``robots`` MJX copies stepped through ``ctrl`` in a vmapped scan, sharded as the loop."""
+def bare_mjx(m, ctrl, robots: int, block: int, max_devices: int | None = None):
+    """``fn(d0) -> d``: ``robots`` MJX copies stepped through ``ctrl`` in a vmapped scan, sharded as the loop (on at
+    most ``max_devices`` devices)."""
     import jax
     import jax.numpy as jnp
     from mujoco import mjx
@@ -176,7 +177,7 @@ def bare_mjx(m, ctrl, robots: int, block: int):
 
         return jax.lax.scan(body, d, ctrl)[0], ()
 
-    bare = runner.make_batch(run_block, axis=0, block=block, check_vma=False)
+    bare = runner.make_batch(run_block, axis=0, block=block, max_devices=max_devices, check_vma=False)
     batch, _ = bare.place(batch, ())
     return (lambda d: bare.run(d, (), len(ctrl))[0]), batch, runner.device_count_for(robots)
 

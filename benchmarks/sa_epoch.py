@@ -85,7 +85,7 @@ def render(results: dict[tuple[str, int], list[dict]], epochs: int, command: str
     import statistics
 
     median = lambda rs: statistics.median(r["median_us"] for r in rs)
-    base = median(results[("op by op (XLA's default)", 1)])
+    base = median(results[("op by op (XLA's default)", min(group for _, group in results))])
     digests = {r["digest"] for rs in results.values() for r in rs}
     rows = [f"| {group} | {name} | {median(rs):.1f} | {min(r['min_us'] for r in rs):.1f} | {base / median(rs):.2f}x | "
             f"{statistics.median(r['compile_s'] for r in rs):.1f} |" for (name, group), rs in results.items()]
@@ -97,7 +97,8 @@ def render(results: dict[tuple[str, int], list[dict]], epochs: int, command: str
         f"(K = 50), one single-threaded device, each variant in its own process, alternated, "
         f"{len(next(iter(results.values())))} processes each, median of {REPEATS} calls per process.",
         "",
-        "| robots (vmapped) | loops | µs per robot-epoch (median) | min | speed-up | compile + first call, s |",
+        "| robots (vmapped) | loops | µs per robot-epoch (median) | min | speed-up (against the first op-by-op row) "
+        "| compile + first call, s |",
         "|---:|---|---:|---:|---:|---:|",
         *rows,
         "",

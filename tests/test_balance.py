@@ -296,7 +296,8 @@ def test_incremental_energy_is_the_full_one_up_to_rounding(mj_model):
     n_in, hid, _ = c.mlp.sizes
     p0, t0 = params[0], jax.tree.map(lambda a: a[0], t)
     p, cache = p0, inc.prepare(p0, t0)[1]
-    for local in (5 * hid + 7, n_in * hid + 7, (n_in + 1) * hid + 7, c.mlp.n_params - 1, 2 * hid + 7):
+    for local in (5 * hid + 7, n_in * hid + 7, (n_in + 1) * hid + 7, c.mlp.n_params - 1, 2 * hid + 7, hid - 1,
+                  (n_in + 1) * hid + hid - 1, n_in * hid - 1):
         i = jnp.array([3 * c.mlp.n_params + local])
         e, cache = jax.jit(inc.propose)(cache, p, i, jnp.array([0.2]), t0)
         p = p.at[i].add(0.2)
@@ -321,7 +322,7 @@ def test_incremental_energy_is_the_full_one_up_to_rounding(mj_model):
         one = lambda tree: jax.tree.map(lambda x: x[0], tree)
         compiled = jax.jit(kernel.step).lower(one(state), one(s)).compile().as_text()
         assert "scatter(" not in compiled
-        if devices.whole_loops():
+        if devices.compiles_loops_whole():
             entry = compiled[compiled.index("\nENTRY"):].split("\n}\n")[0]
             assert " while(" not in entry and "xla_cpu_small_call" in entry
 
@@ -331,7 +332,7 @@ import jax, numpy as np
 from mjx_biped.engine import devices
 from mjx_biped.robot import model
 from mjx_biped.tasks.online import env, training
-assert devices.whole_loops()
+assert devices.compiles_loops_whole()
 config = training.OnlineConfig(chains=4, tilt_deg=0.0, added_mass=0.0, physics="native").resolved()
 e = env.Env.of(config.controller, model.load())
 settings = training.batch_settings(config)
@@ -364,7 +365,7 @@ def test_a_group_anneals_compiled_whole_as_each_robot_alone_under_the_loop_optio
     flags = f"--xla_force_host_platform_device_count=1 {devices.THREAD_FLAG}=false " \
             f"{devices.OPTIONS_FLAG}={devices.LOOP_OPTION}"
     out = subprocess.run([sys.executable, "-c", GROUP_WHOLE], capture_output=True, text=True, timeout=300,
-                         env={**os.environ, "XLA_FLAGS": flags})
+                         env={**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"})
     assert out.returncode == 0 and out.stdout.strip().endswith("same"), out.stderr[-3000:]
 
 

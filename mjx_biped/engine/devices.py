@@ -29,7 +29,7 @@ def cpu_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
-def whole_loops() -> bool:
+def compiles_loops_whole() -> bool:
     """Whether this process's XLA compiles loops whole (``LOOP_OPTION`` in ``XLA_FLAGS``)."""
     return LOOP_OPTION in os.environ.get("XLA_FLAGS", "")
 

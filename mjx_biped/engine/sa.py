@@ -152,7 +152,7 @@ def add_at(x: jax.Array, idx: jax.Array, step: jax.Array) -> jax.Array:
     The same addition, but no scatter: XLA:CPU can compile a while loop
     without scatters into one function (``devices.LOOP_OPTION``); a scatter
     keeps it op by op.  Batched (``vmap``), a scatter unless loops are compiled
-    whole (``_add_one``).
+    whole and the batch has at most ``LANES`` lanes (``_add_one``).
     """
     if idx.size != 1:
         return x.at[idx].add(step)
@@ -170,7 +170,7 @@ def _add_one(x: jax.Array, at: jax.Array, step: jax.Array) -> jax.Array:
 
 @_add_one.def_vmap
 def _add_one_batched(size: int, batched: list[bool], x: jax.Array, at: jax.Array, step: jax.Array):
-    """``_add_one`` over ``size`` lanes: where XLA compiles loops whole (``devices.whole_loops``), a dynamic
+    """``_add_one`` over ``size`` lanes: where XLA compiles loops whole (``devices.compiles_loops_whole``), a dynamic
     update slice per lane (batched, one would be a scatter, which keeps the loop op by op: a group of robots'
     SA epoch); else, or over more than ``LANES`` lanes, one scatter (op by op, one dispatch rather than one per
     lane).  The same additions either way.
@@ -180,7 +180,7 @@ def _add_one_batched(size: int, batched: list[bool], x: jax.Array, at: jax.Array
     here.
     """
     x, at, step = (a if b else jnp.broadcast_to(a, (size, *a.shape)) for a, b in zip((x, at, step), batched))
-    if size > LANES or not devices.whole_loops():
+    if size > LANES or not devices.compiles_loops_whole():
         return x.at[jnp.arange(size), at[:, 0]].add(step[:, 0]), True
     if size == 1:
         return _add_one(x[0], at[0], step[0])[None], True

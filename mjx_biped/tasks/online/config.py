@@ -58,7 +58,7 @@ class OnlineConfig(JsonConfig):
     sa_group: int = param(1, group="controller", low=1, high=4096, identity=False,
                           help="Algorithm 3 anneals the robots whose target is pending in full vmapped groups of "
                                "this many, the rest one by one (faster where many anneal at once; the same bits as 1 "
-                               "wherever measured)")
+                               "wherever measured, for groups of up to 16 under the online CLIs)")
     t0: float = like(RunConfig, "t0", 1e-3)
     delta_t: float = like(RunConfig, "delta_t", 0.85, help="cooling factor in (0, 1]")
     temp_var: int = like(RunConfig, "temp_var", 5, help="SA epochs between coolings")
