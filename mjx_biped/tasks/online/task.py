@@ -225,7 +225,10 @@ def incremental(mlp: MLP, com: Com) -> sa.Incremental | None:
     first-layer weight W1[i, j] or bias b1[j] moves ``z_j`` by ``x_i·step`` (or
     ``step``) and the output by ``W2[j]·(tanh(z_j') − tanh(z_j))``; a
     second-layer weight W2[j] or the bias b2 moves the output by
-    ``step·tanh(z_j)`` (or ``step``), as ``MLP.perturb`` does offline.  Exact
+    ``step·tanh(z_j)`` (or ``step``).  This is ``MLP.perturb``'s update, by indexing
+    rather than its one-hot dots (which suit the offline chains, vmapped op by
+    op): on one network in an epoch compiled whole, calling ``MLP.perturb``
+    gave the same parameters but took ~1.4x as long per epoch.  Exact
     up to rounding: within an epoch the carried energy drifts from ``energy``
     of the parameters by a few ulp per accepted move, and each epoch starts
     again from ``prepare``.  A proposal reads the cache alone, never the
@@ -250,7 +253,7 @@ def incremental(mlp: MLP, com: Com) -> sa.Incremental | None:
         i, step = jnp.reshape(idx, ()), jnp.reshape(step, ())
         net, at = i // n, i % n
         first = at < n_l1  # W1 or b1: a hidden unit moves
-        j = jnp.where(at < n_w1, at % hid, jnp.where(first, at - n_w1, jnp.minimum(at - n_l1, hid - 1)))
+        j = jnp.where(first, at % hid, jnp.minimum(at - n_l1, hid - 1))  # b2: any unit (its W2 is not moved)
         x_i = jnp.where(at < n_w1, task.x[jnp.minimum(at // hid, n_in - 1)], 1.0)
         z_j, w2_j = z[net, j], w2[net, j]
         h_j = jnp.tanh(z_j)
