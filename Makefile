@@ -33,9 +33,10 @@ ENVELOPE ?= sweeps/envelope.toml
 envelope: $(STAMP)
 	$(PY) -m mjx_biped.sweep $(ENVELOPE)
 
-## test: the test suite
+## test: the test suite, its files shared by TEST_WORKERS pytest-xdist workers (its compiles are mostly one core's)
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 $(EVOSAX_STAMP): $(STAMP)
 	$(PY) -m pip install --quiet -e '.[dev,evosax]'
