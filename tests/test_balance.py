@@ -126,7 +126,7 @@ def test_nan_in_one_robot_leaves_the_others_bit_identical(loop, trajectory):
     on, settings, robots = loop
     clean, clean_rec = trajectory
     data = robots.data
-    poisoned = robots._replace(data=data.replace(qvel=data.qvel.at[1].set(jnp.nan)))
+    poisoned = robots._replace(data=data._replace(qvel=data.qvel.at[1].set(jnp.nan)))
     out, rec = _run(on, poisoned, settings)
     assert int(out.status[1]) == task.Verdict.DIVERGED
     others = np.arange(len(out.status)) != 1

@@ -41,7 +41,7 @@ from mjx_biped.tasks.online.task import Buffer, Controller, Settings, Verdict
 class Robot(NamedTuple):
     """State of one robot: physics, networks, set-points, verdict."""
 
-    data: Any  # the backend's physics state: mjx.Data or physics.NativeData
+    data: Any  # the backend's physics state: physics.MjxData or physics.NativeData
     chain: sa.ChainState  # the eight networks' parameters, as one SA chain
     command: jax.Array  # [16] joint set-points (actuator targets)
     balance: jax.Array  # [2] Algorithm 5 offsets of the support foot's ankles (pitch, roll)

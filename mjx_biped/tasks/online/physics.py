@@ -5,8 +5,12 @@ Both give one robot's physics as ``init(p) -> data``, ``step(data, ctrl, p) ->
 reads both the same way), for a ``Perturbation`` ``p``; the environment
 ``vmap``s them over the robots.
 
-- ``mjx``: ``data`` is an ``mjx.Data``, stepped by ``mjx.step`` on the
-  perturbed model (``perturbation.Overrides``); the accelerator path.
+- ``mjx``: ``data`` is an ``MjxData``: what ``mjx.step`` reads of a robot
+  (time, qpos, qvel, warm start) and the sensordata of its last step, stepped
+  as an ``mjx.Data`` rebuilt around it on the perturbed model
+  (``perturbation.Overrides``); the accelerator path.  Everything else in
+  ``mjx.Data`` is recomputed by each step, so carrying it would only cost a
+  select and a copy of each of its ~70 arrays per cycle.
 - ``native``: ``data`` is a ``NativeData``: MuJoCo's float64 full-physics state
   and warm start, kept bit for bit as ``uint32`` pairs (JAX runs in float32),
   with the float32 sensordata and qpos of the last step.  ``step`` hands the
@@ -93,25 +97,43 @@ def _keep_finite(new, old, finite: jax.Array):
     return jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
 
 
+class MjxData(NamedTuple):
+    """One robot's MJX physics: what ``mjx.step`` reads of it (the model has no activations, mocap bodies or
+    applied forces) and the sensordata of its last step (positions before its integration).  Float32, as MJX."""
+
+    time: jax.Array
+    qpos: jax.Array  # [nq] after the last step
+    qvel: jax.Array  # [nv]
+    warmstart: jax.Array  # [nv] qacc_warmstart
+    sensordata: jax.Array  # [nsensordata]
+
+
 def make_mjx(m: mujoco.MjModel) -> Physics:
     """MJX (``impl="jax"``) on the model with each robot's overrides."""
     from mujoco import mjx  # here, not at the top: a native run never loads MJX (~0.7 s of imports)
 
+    if m.na or m.nmocap:
+        raise ValueError("the MJX backend carries no activations or mocap bodies: the model must have none")
     # On this process's device: MJX's default, jax.devices()[0], is process 0's in a cluster (engine.distributed).
     mx, overrides = mjx.put_model(m, device=jax.local_devices()[0], impl="jax"), Overrides.of(m)
+    blank = mjx.make_data(mx)
 
-    def init(p: Perturbation) -> mjx.Data:
+    def carried(d: mjx.Data) -> MjxData:
+        return MjxData(time=d.time, qpos=d.qpos, qvel=d.qvel, warmstart=d.qacc_warmstart, sensordata=d.sensordata)
+
+    def init(p: Perturbation) -> MjxData:
         mxr = overrides.apply(mx, p)
-        return mjx.forward(mxr, mjx.make_data(mxr))
+        return carried(mjx.forward(mxr, mjx.make_data(mxr)))
 
-    def step(d: mjx.Data, ctrl: jax.Array, p: Perturbation, active=True) -> tuple[mjx.Data, jax.Array]:
-        new = mjx.step(overrides.apply(mx, p), d.replace(ctrl=ctrl))
+    def step(d: MjxData, ctrl: jax.Array, p: Perturbation, active=True) -> tuple[MjxData, jax.Array]:
+        full = blank.replace(time=d.time, qpos=d.qpos, qvel=d.qvel, qacc_warmstart=d.warmstart, ctrl=ctrl)
+        new = carried(mjx.step(overrides.apply(mx, p), full))
         finite = jnp.all(jnp.isfinite(new.qpos)) & jnp.all(jnp.isfinite(new.qvel))
         return _keep_finite(new, d, finite), finite
 
     return Physics(name="mjx", init=init, step=step, sensed=lambda d: (d.sensordata, d.qpos),
                    gravity=lambda p: overrides.apply(mx, p).opt.gravity,
-                   restart=lambda d: jnp.concatenate([d.time[None], d.qpos, d.qvel, d.qacc_warmstart]))
+                   restart=lambda d: jnp.concatenate([d.time[None], d.qpos, d.qvel, d.warmstart]))
 
 
 class NativeData(NamedTuple):
