@@ -18,9 +18,9 @@ the job ``--repeats`` times from the same robots (the machine is shared: the
 ratio moved by ±15 % between single runs minutes apart); its ratio is the
 median over the runs of each run's rate over the median of the two bare rates
 beside it.  Native: MuJoCo on 2 threads (``mujoco.rollout.Rollout``, a
-persistent pool, ``online.Native``), 1,000 steps per call.  MJX: ``mjx.step`` in a vmapped scan of 1,000 steps, sharded over the
-devices in the loop's blocks, the same model and solver settings
-(``online.bare_mjx``).
+persistent pool, ``online.Native``), 1,000 steps per call.  MJX: ``mjx.step``
+in a vmapped scan of 1,000 steps, sharded over the devices in the loop's
+blocks, the same model and solver settings (``online.bare_mjx``).
 
     python benchmarks/job.py                                  # print the section
     python benchmarks/job.py --physics native,mjx --robots 12 # also the MJX backend
@@ -138,7 +138,7 @@ def render(rows: list[dict], command: str, load: tuple[str, str]) -> str:
         f"open loop ({BARE_STEPS:,} steps per call) before and after each run of the job: native MuJoCo on 2 "
         "threads (`mujoco.rollout`), or MJX sharded as the loop. A row runs the job `--repeats` times from the same "
         "robots; x bare is the median of each run's ratio to the bare runs beside it (range: the lowest and "
-        "highest), the other figures the median run's.",
+        "highest); loop wall s and robot-steps/s are the median run's, cores used the mean.",
         "",
         "| robots | physics | cycles | loop wall s | robot-steps/s (until each verdict) | bare steps/s (median) "
         "| x bare | range | target | SA epochs per robot-cycle | completed | cores used | compile s | peak RSS MiB |",
@@ -149,7 +149,8 @@ def render(rows: list[dict], command: str, load: tuple[str, str]) -> str:
         target = TARGETS.get((r["physics"], r["robots"]), MJX_TARGET if r["physics"] == "mjx" else None)
         verdict = "—" if target is None else f"≥ {target}x: {'met' if ratio >= target else 'NOT met'}"
         lines.append(f"| {r['robots']} | {r['physics']} | {r['cycles']:,} | {r['wall_s']:.1f} | {r['rate']:,.0f} | "
-                     f"{bare:,.0f} | {ratio:.2f}x | {min(r['ratios']):.2f}-{max(r['ratios']):.2f}x | {verdict} | {r['epochs_per_robot_cycle']:.3f} | "
+                     f"{bare:,.0f} | {ratio:.2f}x | {min(r['ratios']):.2f}-{max(r['ratios']):.2f}x | {verdict} | "
+                     f"{r['epochs_per_robot_cycle']:.3f} | "
                      f"{r['completed']}/{r['robots']} | {r['cores_used']:.2f} | {r['compile_s']:.1f} | "
                      f"{r['rss_mib']:,.0f} |")
     lines.append(END)

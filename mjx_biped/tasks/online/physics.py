@@ -122,8 +122,7 @@ def make_mjx(m: mujoco.MjModel) -> Physics:
         return MjxData(time=d.time, qpos=d.qpos, qvel=d.qvel, warmstart=d.qacc_warmstart, sensordata=d.sensordata)
 
     def init(p: Perturbation) -> MjxData:
-        mxr = overrides.apply(mx, p)
-        return carried(mjx.forward(mxr, mjx.make_data(mxr)))
+        return carried(mjx.forward(overrides.apply(mx, p), blank))  # the overrides change no field of make_data
 
     def step(d: MjxData, ctrl: jax.Array, p: Perturbation, active=True) -> tuple[MjxData, jax.Array]:
         full = blank.replace(time=d.time, qpos=d.qpos, qvel=d.qvel, qacc_warmstart=d.warmstart, ctrl=ctrl)
