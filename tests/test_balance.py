@@ -137,6 +137,26 @@ def test_nan_in_one_robot_leaves_the_others_bit_identical(loop, trajectory):
         np.testing.assert_array_equal(np.asarray(a)[others], np.asarray(b)[others])
 
 
+def test_a_batch_whose_robots_all_have_verdicts_runs_no_more(loop):
+    """Once every robot of a block has its verdict its remaining windows are not run (``env.make``): the robots
+    come back as they were, and the skipped windows' records are those of the last window run."""
+    on, settings, robots = loop
+    data = robots.data
+    others = np.arange(len(robots.status)) != 1
+    decided = robots._replace(status=jnp.where(others, task.Verdict.FELL, robots.status).astype(jnp.int32),
+                              finished=jnp.where(others, 0, robots.finished).astype(jnp.int32),
+                              data=data._replace(qvel=data.qvel.at[1].set(jnp.nan)))  # robot 1 diverges at once
+    out, rec = on.run(decided, settings, CHUNK)
+    assert int(out.status[1]) == task.Verdict.DIVERGED and int(out.cycle[1]) == 1 and int(out.finished[1]) == 1
+    for a, b in zip(jax.tree.leaves(out.data), jax.tree.leaves(decided.data)):
+        np.testing.assert_array_equal(np.asarray(a)[others], np.asarray(b)[others])
+    np.testing.assert_array_equal(out.cycle[others], decided.cycle[others])
+    for leaf in jax.tree.leaves(rec):  # [CHUNK, R, ...], one window per cycle (record_every = 1)
+        leaf = np.asarray(leaf)
+        np.testing.assert_array_equal(leaf[1:], np.broadcast_to(leaf[:1], leaf[1:].shape))
+    assert rec.cycle.shape[0] == CHUNK and np.all(np.asarray(rec.cycle)[:, 1] == 1)
+
+
 @pytest.fixture(scope="module")
 def full_run(tmp_path_factory, loop):
     path = tmp_path_factory.mktemp("online") / "full"

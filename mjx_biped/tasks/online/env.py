@@ -323,14 +323,25 @@ def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
     batched_step, batched_record = env.batch_step, jax.vmap(env.record)
 
     def run_block(robots, settings, n_cycles):
+        """``n_cycles`` of a block in windows of ``record_every``, each recorded; the windows after every robot
+        has its verdict are not run (MJX would step the frozen robots): their records are the last."""
+        n = n_cycles // controller.record_every
+
         def inner(r, _):
             return batched_step(r, settings), None
 
-        def outer(r, _):
+        def window(carry):
+            k, r, records = carry
             r = jax.lax.scan(inner, r, None, length=controller.record_every)[0]
-            return r, batched_record(r, settings)
+            return k + 1, r, jax.tree.map(lambda a, x: a.at[k].set(x), records, batched_record(r, settings))
 
-        return jax.lax.scan(outer, robots, None, length=n_cycles // controller.record_every)
+        running = lambda carry: (carry[0] < n) & jnp.any(carry[1].status == Verdict.RUNNING)
+        empty = jax.tree.map(lambda x: jnp.zeros((n, *x.shape), x.dtype),
+                             jax.eval_shape(batched_record, robots, settings))
+        k, robots, records = jax.lax.while_loop(running, window, (jnp.int32(0), robots, empty))
+        last = batched_record(robots, settings)
+        skipped = jnp.arange(n) >= k
+        return robots, jax.tree.map(lambda a, x: jnp.where(skipped.reshape(-1, *[1] * x.ndim), x, a), records, last)
 
     mjx = env.physics.name == "mjx"
     block = controller.robot_block if mjx else None
