@@ -42,13 +42,14 @@ $(EVOSAX_STAMP): $(STAMP)
 	$(PY) -m pip install --quiet -e '.[dev,evosax]'
 	touch $(EVOSAX_STAMP)
 
-## bench: side-by-side benchmarks (offline SA, online loop vs native MuJoCo, the default job's loop vs native, online
-## SA epochs compiled whole or op by op, baselines with the optional evosax, optimisers at equal wall time,
+## bench: side-by-side benchmarks (offline SA, online loop vs native MuJoCo, the default job's loop vs bare native
+## and bare MJX, the MJX loop's parts, online SA epochs compiled whole or op by op, baselines with the optional evosax, optimisers at equal wall time,
 ## 2 processes against 1); writes their tables into BENCHMARKS.md
 bench: $(EVOSAX_STAMP)
 	$(PY) benchmarks/offline.py --write BENCHMARKS.md
 	$(PY) benchmarks/online.py --write BENCHMARKS.md
-	$(PY) benchmarks/job.py --write BENCHMARKS.md
+	$(PY) benchmarks/job.py --physics native,mjx --write BENCHMARKS.md
+	$(PY) benchmarks/mjx_parts.py --write BENCHMARKS.md
 	$(PY) benchmarks/sa_epoch.py --write BENCHMARKS.md
 	$(PY) benchmarks/baselines.py --write BENCHMARKS.md
 	$(PY) benchmarks/walltime.py --write BENCHMARKS.md
