@@ -18,8 +18,9 @@ so its working set stays in cache.  The layouts in use:
   ``[R, ...]`` (``inputs_axis=0``, sharded and blocked with the robots);
 - the baselines: chains ``[C, ...]``, ``axis=0``, hyperparameters replicated.
 
-Neither the device count nor the blocking changes a member's result: both only
-move data; every member runs the same per-member program.
+Neither the device count nor the blocking changes a member's program: both only
+move data.  Its bits can change where a device's batch width does (XLA vectorises
+a batch of one, or a wider block, differently: README, "Devices").
 """
 
 from __future__ import annotations

@@ -35,7 +35,6 @@ steps this robot ~3.7x faster than MJX there) and MJX on an accelerator.
 
 from __future__ import annotations
 
-import os
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -43,6 +42,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from mjx_biped.engine import devices
 from mjx_biped.robot import model, native, native_ffi
 from mjx_biped.robot.perturbation import Overrides, Perturbation, gravity
 
@@ -160,8 +160,9 @@ def _f64(x: np.ndarray) -> np.ndarray:
 
 
 def native_threads() -> int:
-    """Threads of each native pool: the cores shared among the local devices (each steps its shard)."""
-    return max(1, (os.cpu_count() or 1) // len(jax.local_devices()))
+    """Threads of each native pool: the cores this process may run on (``devices.cpu_cores``: its affinity, as
+    ``use_cpu_cores`` counts them) shared among the local devices (each steps its shard)."""
+    return max(1, devices.cpu_cores() // len(jax.local_devices()))
 
 
 # jax.pure_callback hands the callback its operands as arrays put on CPU device 0, and PjRt's CPU client copies
