@@ -9,11 +9,11 @@ import pytest
 
 from mjx_biped import sweep
 from mjx_biped.cli import sweep as sweep_cli
-from mjx_biped.sweep import online_report
+from mjx_biped.sweep import grouping, online_report
 from mjx_biped.sweep.cache import load_group
 from mjx_biped.sweep.report import Setting, gather
 from mjx_biped.sweep.stats import wilson
-from mjx_biped.tasks.online import training
+from mjx_biped.tasks.online import physics, training
 from mjx_biped.tasks.online.config import OnlineConfig
 
 # Two cells of 2 robots, 200 cycles (native physics): with group_chains = 2 one cell per group, with 4 one group.
@@ -71,6 +71,14 @@ def test_online_kind_traced_fields_share_one_program():
     assert len({g.static for g in motions}) == 2  # the motion is a shape: one program each
     offline = sweep.parse({"chains": 4, "epochs": 10, "grid": {"t0": [1.0, 2.0]}})
     assert offline.task == "offline" and len(sweep.plan(offline)) == 1
+
+
+def test_auto_physics_is_resolved_before_a_group_is_named():
+    """A group's run configurations (and so its id and file) name the backend ``auto`` runs on here, so a file
+    computed natively is not read back for an MJX run on an accelerator."""
+    sw = sweep.parse({"physics": "auto", "chains": 2, "grid": {"tilt_deg": [0.0, 0.5]}})
+    (group,) = sweep.plan(sw)
+    assert [c.physics for c in grouping.run_configs(sw, group.members)] == [physics.resolve("auto")] * 2
 
 
 @pytest.mark.timeout(400)
