@@ -15,6 +15,7 @@ import json
 from mjx_biped.engine import compilation
 compilation.use_cache()
 import jax, jax.numpy as jnp
+import numpy as np
 hits = []
 jax.monitoring.register_event_listener(lambda name, **kw: hits.append(name) if name.endswith("cache_hits") else None)
 def body(x, _):
@@ -23,7 +24,9 @@ def body(x, _):
     return x, x.sum()
 f = jax.jit(lambda x: jax.lax.scan(body, x, None, length=8))
 out = f(jnp.linspace(0, 1, 256).reshape(16, 16))[1]
-print(json.dumps({"hits": len(hits), "out": [float(v) for v in out],
+# To the host without a second program (iterating a jax.Array compiles an unstack, which a loaded machine can take
+# past MIN_COMPILE_SECONDS to compile, and so write, in one process and not the other).
+print(json.dumps({"hits": len(hits), "out": np.asarray(out).tolist(),
                    "dir": jax.config.jax_compilation_cache_dir}))
 """
 
