@@ -55,9 +55,10 @@ class BareMjx:
     def __init__(self, m, robots: int, ctrl, block: int):
         import jax
 
-        # As the loop (``env.make``): on a CPU, more than one block per device runs on one device (two hang).
-        crowded = jax.default_backend() == "cpu" and robots > block * len(jax.local_devices()) > block
-        self.fn, self.start, _ = bare_mjx(m, ctrl, robots, block, max_devices=1 if crowded else None)
+        from mjx_biped.tasks.online import env
+
+        # As the loop: on a CPU, more than one block per device runs on one device (two hang).
+        self.fn, self.start, _ = bare_mjx(m, ctrl, robots, block, max_devices=env.mjx_max_devices(robots, block))
         self.steps = robots * ctrl.shape[0]
         jax.block_until_ready(self.fn(self.start))  # the compile
 

@@ -50,7 +50,8 @@ def measure(robots: int, windows: list[int], repeats: int) -> dict[str, list[tup
     config = training.OnlineConfig(chains=robots, tilt_deg=0.0, added_mass=0.0, physics="mjx").resolved()
     m, block = model.load(), config.controller.robot_block
     ctrl = ramp_controls(m, config, CYCLES)
-    bare, start, _ = bare_mjx(m, ctrl, robots, block)
+    devices = env.mjx_max_devices(robots, block)  # as the loop (on a CPU, more than a block per device: one)
+    bare, start, _ = bare_mjx(m, ctrl, robots, block, max_devices=devices)
     settings = training.batch_settings(config)
     backend, controls = physics.make("mjx", m), jnp.asarray(ctrl, jnp.float32)
 
@@ -58,15 +59,16 @@ def measure(robots: int, windows: list[int], repeats: int) -> dict[str, list[tup
         step = lambda d, c: (jax.vmap(lambda di, pi: backend.step(di, c, pi)[0])(d, p), None)
         return jax.lax.scan(step, d, controls)[0], ()
 
-    alone = runner.make_batch(run_block, axis=0, inputs_axis=0, block=block, check_vma=False)
+    alone = runner.make_batch(run_block, axis=0, inputs_axis=0, block=block, max_devices=devices, check_vma=False)
     data, perturbation = alone.place(jax.vmap(backend.init)(settings.perturbation), settings.perturbation)
     online = env.make(config.controller)
     no_sa = settings._replace(max_epochs=np.zeros_like(settings.max_epochs))
     state, states = training.init_robots(config, online, settings), {}
-    for w in range(max(windows) + 1):
+    for w in range(max(windows)):
         if w in windows:
-            states[w] = jax.block_until_ready(state)
+            states[w] = state
         state = online.run(state, settings, CYCLES)[0]
+    states = {w: jax.block_until_ready(states.get(w, state)) for w in windows}
     parts = {"bare MJX": lambda: bare(start), "the loop's physics": lambda: alone.run(data, perturbation, CYCLES)[0]}
     for w in windows:
         parts[f"loop, no SA (from cycle {w * CYCLES:,})"] = lambda s=states[w]: online.run(s, no_sa, CYCLES)[0]

@@ -43,8 +43,8 @@ def run_configs(sweep: Sweep, members) -> list:
     """The configurations the members actually run: their seed replaced by ``run_seed`` and, online, ``physics =
     "auto"`` resolved to the backend it runs on here, so that a group's id and file name their engine (a group
     computed natively is not taken for an MJX one on an accelerator)."""
-    seeded = (dataclasses.replace(sweep.configs[i], seed=run_seed(sweep.configs[i])) for i in members)
-    return [c.resolved() if hasattr(c, "resolved") else c for c in seeded]
+    seeded = [dataclasses.replace(sweep.configs[i], seed=run_seed(sweep.configs[i])) for i in members]
+    return [c.resolved() for c in seeded] if sweep.task == "online" else seeded
 
 
 def plan(sweep: Sweep) -> tuple[Group, ...]:

@@ -309,6 +309,18 @@ class Online(NamedTuple):
     outputs: Callable[[jax.Array, jax.Array], jax.Array]  # (params [P], x [..., 44]) -> [..., 8]
 
 
+def mjx_max_devices(robots: int, block: int) -> int | None:
+    """The devices an MJX batch of ``robots`` in blocks of ``block`` may be sharded over (None: all).
+
+    MJX on several CPU devices hangs once a device runs more than one block
+    (256 robots on 2): the batched Cholesky of its Newton solver (LAPACK) waits
+    for batch tasks on XLA's CPU pool, which the devices fill (README,
+    "Online"); such batches run on one device.
+    """
+    crowded = jax.default_backend() == "cpu" and robots > block * len(jax.local_devices()) > block
+    return 1 if crowded else None
+
+
 @functools.cache
 def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
     """Builds (once per controller) the online loop over robots; the motion comes with the ``Settings``.
@@ -346,11 +358,8 @@ def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
     mjx = env.physics.name == "mjx"
     block = controller.robot_block if mjx else None
     batch = runner.make_batch(run_block, axis=0, inputs_axis=0, block=block, check_vma=False)
-    # MJX on several CPU devices hangs once a device runs more than one block (256 robots on 2): the batched
-    # Cholesky of its Newton solver (LAPACK) waits for batch tasks on XLA's CPU pool, which the devices fill
-    # (README, "Online"); such batches run on one device.
     one = runner.make_batch(run_block, axis=0, inputs_axis=0, block=block, max_devices=1, check_vma=False)
-    crowded = lambda n: mjx and jax.default_backend() == "cpu" and n > block * len(jax.local_devices()) > block
+    crowded = lambda n: mjx and mjx_max_devices(n, block) == 1
 
     def run(robots: Robot, settings: Settings, n_cycles: int):
         if n_cycles % controller.record_every:
