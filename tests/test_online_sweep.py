@@ -4,12 +4,15 @@ import csv
 import dataclasses
 import math
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from mjx_biped import sweep
 from mjx_biped.cli import sweep as sweep_cli
 from mjx_biped.sweep import grouping, online_report
+from mjx_biped.sweep import online as sweep_online
 from mjx_biped.sweep.cache import load_group
 from mjx_biped.sweep.report import Setting, gather
 from mjx_biped.sweep.stats import wilson
@@ -233,6 +236,22 @@ def test_a_batch_that_all_falls_ends_at_once_with_its_table(tmp_path):
         rows = list(csv.DictReader(f))
     assert len(rows) == 2 and all(float(r["fell_share"]) == 1.0 for r in rows)
     assert all(int(r["cycles_run"]) <= 300 for r in rows), [r["cycles_run"] for r in rows]
+
+
+def test_into_lanes_writes_the_fresh_rows_and_nothing_else():
+    """Three fresh robots (a batch padded to 4, the padding dropped) into lanes 5, 0 and 2 of 6: those lanes hold
+    the pool's rows, typed keys included, and the other lanes are unchanged."""
+    lanes_tree = {"x": jnp.arange(12.0).reshape(6, 2), "key": jax.random.split(jax.random.key(0), 6)}
+    pool = {"x": -np.arange(16.0, dtype=np.float32).reshape(8, 2), "key": jax.random.split(jax.random.key(1), 8)}
+    keep = {k: np.asarray(jax.random.key_data(v) if k == "key" else v) for k, v in lanes_tree.items()}
+    raw = sweep_online._raw_keys(pool)
+    out = sweep_online.into_lanes(lanes_tree, raw, np.array([7, 1, 3]), np.array([5, 0, 2]))
+    want = {k: v.copy() for k, v in keep.items()}
+    for k in want:
+        want[k][[5, 0, 2]] = raw[k][[7, 1, 3]]
+    np.testing.assert_array_equal(np.asarray(out["x"]), want["x"])
+    np.testing.assert_array_equal(np.asarray(jax.random.key_data(out["key"])), want["key"])
+    assert jax.random.key_impl(out["key"]) == jax.random.key_impl(pool["key"])
 
 
 def test_stalled_robots_end_at_stall_cycles_and_their_lanes_take_the_next(tmp_path):

@@ -16,6 +16,7 @@ where the group is dealt to it (``execute.run``).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from typing import Callable
 
@@ -48,6 +49,50 @@ def _outcome(r: env.Robot) -> dict:
             "worst_excursion": r.worst_excursion, "targets": r.target + r.learned, "longest_wait": r.longest_wait}
 
 
+def _with_rows(a: np.ndarray, rows: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """A copy of ``a`` with ``a[rows] = values``."""
+    out = np.array(a)
+    out[rows] = values
+    return out
+
+
+def _raw_keys(tree):
+    """``tree`` with its typed PRNG keys as their raw data (NumPy), for host-side row picking."""
+    import jax
+
+    from mjx_biped.engine.keys import is_key
+
+    return jax.tree.map(lambda x: np.asarray(jax.random.key_data(x)) if is_key(x.dtype) else x, tree)
+
+
+def into_lanes(tree, pool, fresh: np.ndarray, lanes: np.ndarray):
+    """``tree`` (``[L, ...]`` on the devices, donated) with lane ``lanes[i]`` set to row ``fresh[i]`` of ``pool``
+    (on the host, typed keys as their data: ``_raw_keys``), in place: only those rows go to the devices.  Batches
+    are padded to a power of two (one compile per size, not per count), the padding dropped."""
+    import jax
+
+    pad = (1 << (len(fresh) - 1).bit_length()) - len(fresh)
+    rows = jax.tree.map(lambda x: x[np.concatenate([fresh, np.repeat(fresh[:1], pad)])], pool)
+    return _set_rows()(tree, rows, np.concatenate([lanes, np.full(pad, jax.tree.leaves(tree)[0].shape[0])]))
+
+
+@functools.cache
+def _set_rows():
+    """``set_rows(tree, rows, lanes)``: ``into_lanes``' compiled program (a lane past the end is dropped)."""
+    import jax
+
+    from mjx_biped.engine.keys import is_key
+
+    def put(a, b, lanes):
+        if is_key(a.dtype):
+            return jax.random.wrap_key_data(jax.random.key_data(a).at[lanes].set(b, mode="drop"),
+                                            impl=jax.random.key_impl(a))
+        return a.at[lanes].set(b, mode="drop")
+
+    return jax.jit(lambda tree, rows, lanes: jax.tree.map(lambda a, b: put(a, b, lanes), tree, rows),
+                   donate_argnums=0)
+
+
 class Lanes:
     """A group's robots stepped ``lanes`` at a time: a lane whose robot has its verdict (or reached
     ``max_cycles``) takes the group's next robot, so a finished robot stops costing cycles.
@@ -71,12 +116,15 @@ class Lanes:
     def __init__(self, robots: env.Robot, settings: task.Settings, lanes: int, max_cycles: int):
         import jax
 
-        self.pool, self.pool_settings, self.max_cycles = robots, settings, max_cycles
+        # The pool on the host (a typed key as its data): a refill sends only its fresh robots to the devices.
+        self.pool, self.pool_settings = _raw_keys(distributed.host(robots)), distributed.host(settings)
+        self.max_cycles = max_cycles
         n = robots.cycle.shape[0]
         self.order = np.random.default_rng(self.ENTRY_SEED).permutation(n)  # the pool's robots in entry order
         self.robot = self.order[:min(lanes, n)].copy()  # the robot in each lane; -1: none
         self.next = len(self.robot)
-        self.robots, self.settings = (jax.tree.map(lambda x: x[self.robot], t) for t in (robots, settings))
+        self.robots = jax.tree.map(lambda x: x[self.robot], robots)
+        self.settings = jax.tree.map(lambda x: x[self.robot], self.pool_settings)
         self.cycle = np.zeros(len(self.robot), np.int64)
         self.outcomes: dict[int, dict] = {}  # robot -> ``_outcome`` (host)
 
@@ -86,9 +134,12 @@ class Lanes:
         return rule(int(self.cycle[live].max())) if live.any() else 0
 
     def refill(self, robots: env.Robot) -> None:
-        """After a chunk: takes the outcomes of the lanes whose robot is done and hands them the next robots."""
+        """After a chunk: takes the outcomes of the lanes whose robot is done and hands them the next robots.
+
+        Only the lanes' small fields come to the host (the outcomes); the fresh
+        robots go into their lanes on the devices (``into_lanes``).
+        """
         import jax
-        import jax.numpy as jnp
 
         self.robots = robots
         status, cycle = distributed.host((robots.status, robots.cycle))
@@ -96,17 +147,18 @@ class Lanes:
         done = np.flatnonzero((self.robot >= 0) & ((status != task.Verdict.RUNNING) | (self.cycle >= self.max_cycles)))
         if not len(done):
             return
-        host = distributed.host(robots)
-        outcome = _outcome(host)
+        small = robots._replace(data=None, buffer=None, chain=robots.chain._replace(params=None, best_params=None))
+        outcome = _outcome(distributed.host(small))
         for lane in done:
             self.outcomes[int(self.robot[lane])] = {k: np.asarray(v[lane]) for k, v in outcome.items()}
         fresh = self.order[self.next:self.next + len(done)]
         lanes, idle = done[:len(fresh)], done[len(fresh):]
         self.next += len(fresh)
         self.robot[done], self.robot[lanes], self.cycle[lanes] = -1, fresh, 0
-        put = lambda old, new: jax.tree.map(lambda a, b: jnp.asarray(a).at[lanes].set(b[fresh]), old, new)
-        self.robots, settings = put(host, self.pool), put(self.settings, self.pool_settings)
-        self.settings = settings._replace(max_epochs=settings.max_epochs.at[idle].set(0))
+        self.settings = jax.tree.map(lambda a, b: _with_rows(a, lanes, b[fresh]), self.settings, self.pool_settings)
+        self.settings.max_epochs[idle] = 0
+        if len(fresh):
+            self.robots = into_lanes(robots, self.pool, fresh, lanes)
 
     def outcome(self) -> dict[str, np.ndarray]:
         """Every robot's ``_outcome``, ``[N]`` in the group's order (once every lane is empty)."""
