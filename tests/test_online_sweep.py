@@ -240,7 +240,7 @@ def test_a_batch_that_all_falls_ends_at_once_with_its_table(tmp_path):
 
 def test_into_lanes_writes_the_fresh_rows_and_nothing_else():
     """Three fresh robots (a batch padded to 4, the padding dropped) into lanes 5, 0 and 2 of 6: those lanes hold
-    the pool's rows, typed keys included, and the other lanes are unchanged."""
+    the pool's rows, typed keys included, and the other lanes are unchanged; no fresh robot leaves them as they are."""
     lanes_tree = {"x": jnp.arange(12.0).reshape(6, 2), "key": jax.random.split(jax.random.key(0), 6)}
     pool = {"x": -np.arange(16.0, dtype=np.float32).reshape(8, 2), "key": jax.random.split(jax.random.key(1), 8)}
     keep = {k: np.asarray(jax.random.key_data(v) if k == "key" else v) for k, v in lanes_tree.items()}
@@ -252,6 +252,7 @@ def test_into_lanes_writes_the_fresh_rows_and_nothing_else():
     np.testing.assert_array_equal(np.asarray(out["x"]), want["x"])
     np.testing.assert_array_equal(np.asarray(jax.random.key_data(out["key"])), want["key"])
     assert jax.random.key_impl(out["key"]) == jax.random.key_impl(pool["key"])
+    assert sweep_online.into_lanes(out, raw, np.array([], int), np.array([], int)) is out  # no fresh robot
 
 
 def test_stalled_robots_end_at_stall_cycles_and_their_lanes_take_the_next(tmp_path):

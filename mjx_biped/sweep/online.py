@@ -71,6 +71,8 @@ def into_lanes(tree, pool, fresh: np.ndarray, lanes: np.ndarray):
     are padded to a power of two (one compile per size, not per count), the padding dropped."""
     import jax
 
+    if not len(fresh):
+        return tree
     pad = (1 << (len(fresh) - 1).bit_length()) - len(fresh)
     rows = jax.tree.map(lambda x: x[np.concatenate([fresh, np.repeat(fresh[:1], pad)])], pool)
     return _set_rows()(tree, rows, np.concatenate([lanes, np.full(pad, jax.tree.leaves(tree)[0].shape[0])]))
@@ -157,8 +159,7 @@ class Lanes:
         self.robot[done], self.robot[lanes], self.cycle[lanes] = -1, fresh, 0
         self.settings = jax.tree.map(lambda a, b: _with_rows(a, lanes, b[fresh]), self.settings, self.pool_settings)
         self.settings.max_epochs[idle] = 0
-        if len(fresh):
-            self.robots = into_lanes(robots, self.pool, fresh, lanes)
+        self.robots = into_lanes(robots, self.pool, fresh, lanes)
 
     def outcome(self) -> dict[str, np.ndarray]:
         """Every robot's ``_outcome``, ``[N]`` in the group's order (once every lane is empty)."""
