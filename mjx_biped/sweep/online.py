@@ -157,8 +157,8 @@ class Lanes:
         lanes, idle = done[:len(fresh)], done[len(fresh):]
         self.next += len(fresh)
         self.robot[done], self.robot[lanes], self.cycle[lanes] = -1, fresh, 0
-        self.settings = jax.tree.map(lambda a, b: _with_rows(a, lanes, b[fresh]), self.settings, self.pool_settings)
-        self.settings.max_epochs[idle] = 0
+        settings = jax.tree.map(lambda a, b: _with_rows(a, lanes, b[fresh]), self.settings, self.pool_settings)
+        self.settings = settings._replace(max_epochs=_with_rows(settings.max_epochs, idle, 0))
         self.robots = into_lanes(robots, self.pool, fresh, lanes)
 
     def outcome(self) -> dict[str, np.ndarray]:
