@@ -1,13 +1,17 @@
 """What an online run does before its loop: the batch it allocates is the one its memory check measured, built
-in as few programs as the same bits allow, and a native run never loads MJX."""
+in as few programs as the same bits allow, kept by the persistent compilation cache, and a native run never loads
+MJX."""
 
+import os
 import subprocess
 import sys
 
 import jax
 import numpy as np
 
+from mjx_biped.engine import compilation
 from mjx_biped.engine.keys import chain_keys
+from mjx_biped.robot import model
 from mjx_biped.tasks.online import env, training
 
 CONFIG = training.OnlineConfig(physics="native", chains=2, hidden=(8,), k=10)
@@ -35,6 +39,26 @@ def test_the_memory_check_measures_the_batch_that_is_allocated():
     spec = lambda tree: [(x.shape, x.dtype) for x in jax.tree.leaves(tree)]
     assert spec(shapes) == spec((robots, settings))
     assert training.robot_bytes(CONFIG, online) * 6 == sum(x.nbytes for x in _leaves((robots, settings)))
+    # The initial physics states made on the host (``Physics.initial``) are those ``Env.init`` calls back for.
+    called_back = jax.jit(jax.vmap(env.Env.of(CONFIG.controller, model.load()).init))(
+        training.robot_keys(CONFIG.seed, 6), settings)
+    assert [a.tobytes() for a in _leaves(robots)] == [b.tobytes() for b in _leaves(called_back)]
+
+
+def test_a_native_runs_init_is_a_program_the_compilation_cache_keeps(tmp_path):
+    """A native batch's initial states are made on the host, so ``online.init``'s program holds no callback,
+    and a run writes it to the persistent compilation cache (JAX keeps no program with a callback): the next
+    run loads it (~3 s of compile at the default job's size)."""
+    code = ("from mjx_biped.engine import compilation; compilation.use_cache()\n"
+            "from mjx_biped.tasks.online import env, training\n"
+            f"config = training.{CONFIG!r}\n"
+            "online = env.make(config.controller)\n"
+            "training.init_robots(config, online, training.batch_settings(config))\n")
+    environ = {k: v for k, v in os.environ.items() if k not in (compilation.OFF, "JAX_COMPILATION_CACHE_DIR")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         env={**environ, "MJX_BIPED_CACHE": str(tmp_path)})
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert any(p.name.startswith("jit_init-") for p in (tmp_path / "xla").iterdir())
 
 
 def test_a_native_run_never_imports_mjx():

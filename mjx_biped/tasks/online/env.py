@@ -207,9 +207,10 @@ class Env:
         return task.task_for(self.observer.inputs(obs, target), target, robot.balance, obs, single,
                              self.observer.biped.moving_dof, self.com, settings.sa.task)
 
-    def init(self, key: jax.Array, settings: Settings) -> Robot:
-        """A robot at rest at the model's initial pose, its networks drawn from LimitsW."""
-        d = self.physics.init(settings.perturbation)
+    def init(self, key: jax.Array, settings: Settings, data=None) -> Robot:
+        """A robot at rest at the model's initial pose, its networks drawn from LimitsW; ``data``: its physics
+        state there (``physics.init``'s, or ``Physics.initial``'s row; default: ``physics.init``)."""
+        d = self.physics.init(settings.perturbation) if data is None else data
         c = self.controller
         command = jnp.zeros(len(model.JOINT_NAMES), jnp.float32)
         zero = jnp.int32(0)
@@ -318,11 +319,13 @@ class Env:
 
 
 class Online(NamedTuple):
-    """The compiled pieces: ``init(keys [R], settings [R]) -> Robot [R]``;
+    """The compiled pieces: ``init(keys [R], settings [R]) -> Robot [R]``; ``shapes(keys, settings)``: the
+    shapes ``init`` gives, with nothing allocated or compiled (the trace that ``init``'s call reuses);
     ``run(robots, settings, n_cycles) -> (robots, Record [n/record_every, R])``; ``prepare(robots, settings,
     n_cycles)`` compiles ``run``'s program for these shapes ahead (``runner.Batch.prepare``)."""
 
     init: Callable[..., Robot]
+    shapes: Callable[..., Robot]
     run: Callable[..., tuple[Robot, Record]]
     prepare: Callable[..., None]
     step: Callable[[Robot, Settings], Robot]  # one cycle of one robot
@@ -390,5 +393,16 @@ def make(controller: Controller, m: mujoco.MjModel | None = None) -> Online:
     def prepare(robots: Robot, settings: Settings, n_cycles: int) -> None:
         (one if crowded(robots.cycle.shape[0]) else batch).prepare(robots, settings, n_cycles)
 
-    return Online(init=jax.jit(jax.vmap(env.init)), run=run, prepare=prepare, step=env.step, energy=env.energy,
+    # The physics' initial states come in from outside the program where they are made on the host
+    # (``Physics.initial``): a program without callbacks is one the persistent compilation cache keeps.
+    init_program, initial = jax.jit(jax.vmap(env.init)), env.physics.initial
+
+    def init(keys: jax.Array, settings: Settings) -> Robot:
+        return init_program(keys, settings, None if initial is None else initial(settings.perturbation))
+
+    def shapes(keys: jax.Array, settings: Settings) -> Robot:
+        data = None if initial is None else jax.eval_shape(jax.vmap(env.physics.init), settings.perturbation)
+        return jax.eval_shape(init_program, keys, settings, data)
+
+    return Online(init=init, shapes=shapes, run=run, prepare=prepare, step=env.step, energy=env.energy,
                   outputs=env.outputs)

@@ -70,6 +70,10 @@ class Physics(NamedTuple):
       gravity: ``gravity(p) -> [3]`` gravity in the floor's frame.
       restart: ``restart(data) -> [n]``: what restarts the physics exactly (time, qpos, qvel, warm start) as
         one flat vector, for the records (``decode`` reads it back).
+      initial: ``initial(p [R]) -> data [R]``, ``init`` of a batch made outside any program, where ``init`` calls
+        back to the host (native: there, in NumPy, the same bits): a program that holds a callback is not kept
+        in the persistent compilation cache, so every run would compile ``env.make``'s init again (~3 s).
+        None where ``init`` traces into the program (MJX).
     """
 
     name: str
@@ -78,6 +82,7 @@ class Physics(NamedTuple):
     sensed: Callable[[Any], tuple[jax.Array, jax.Array]]
     gravity: Callable[[Perturbation], jax.Array]
     restart: Callable[[Any], jax.Array]
+    initial: Callable[[Perturbation], Any] | None = None
 
 
 def decode(name: str, restart: np.ndarray, m: mujoco.MjModel | None = None) -> dict[str, np.ndarray]:
@@ -263,7 +268,8 @@ def make_native(m: mujoco.MjModel, threads: int | None = None, ffi: bool = True)
     g = float(-m.opt.gravity[2])
     return Physics(name="native", init=init, step=step, sensed=lambda d: (d.sensordata, d.qpos),
                    gravity=lambda p: gravity(p.tilt, g),
-                   restart=lambda d: jnp.concatenate([d.state, d.warmstart]))  # (time, qpos, qvel), warm start
+                   restart=lambda d: jnp.concatenate([d.state, d.warmstart]),  # (time, qpos, qvel), warm start
+                   initial=lambda p: host_init(np.asarray(p.tilt), np.asarray(p.added_mass)))
 
 
 def make(name: str, m: mujoco.MjModel | None = None) -> Physics:

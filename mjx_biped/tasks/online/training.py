@@ -72,12 +72,12 @@ def abstract_batch(config: OnlineConfig, online: env.Online) -> tuple[env.Robot,
     """The shapes of the robots and their settings ``[R, ...]``, with nothing allocated or compiled.
 
     The settings' shapes come from one robot per group; the robots' from
-    tracing ``online.init`` on the whole batch, the trace that its call reuses.
+    tracing ``online.init`` on the whole batch (``Online.shapes``), the trace that its call reuses.
     """
     one = jax.eval_shape(dataclasses.replace(config, chains=1).settings)  # [groups, ...]
     n = config.chains * len(config.groups())
     settings = jax.tree.map(lambda x: jax.ShapeDtypeStruct((n, *x.shape[1:]), x.dtype), one)
-    return jax.eval_shape(online.init, robot_keys(config.seed, n), settings), settings
+    return online.shapes(robot_keys(config.seed, n), settings), settings
 
 
 def robot_bytes(config: OnlineConfig, online: env.Online) -> float:
@@ -117,7 +117,7 @@ def load_config(run_dir: pathlib.Path) -> OnlineConfig:
 def restore(run_dir: pathlib.Path, config: OnlineConfig, online: env.Online,
             settings: task.Settings, step: int | None = None) -> tuple[env.Robot, int]:
     """The robots of checkpoint ``step`` (default: the latest) of a run, and its cycle."""
-    abstract = jax.eval_shape(lambda: _on_disk(init_robots(config, online, settings), 0))
+    abstract = jax.eval_shape(_on_disk, online.shapes(robot_keys(config.seed, settings.delta_c.shape[0]), settings), 0)
     with run_directory(run_dir).checkpoints(create=False) as ckpt:
         disk = ckpt.restore(abstract, step)
     return disk["robots"], int(disk["cycle"])
