@@ -319,8 +319,9 @@ class Env:
 
 
 class Online(NamedTuple):
-    """The compiled pieces: ``init(keys [R], settings [R]) -> Robot [R]``; ``shapes(keys, settings)``: the
-    shapes ``init`` gives, with nothing allocated or compiled (the trace that ``init``'s call reuses);
+    """The compiled pieces: ``init(keys [R], settings [R]) -> Robot [R]`` (settings this process can read:
+    natively, the initial states are made on the host); ``shapes(keys, settings)``: the shapes ``init`` gives,
+    with nothing allocated or compiled (the trace that ``init``'s call reuses);
     ``run(robots, settings, n_cycles) -> (robots, Record [n/record_every, R])``; ``prepare(robots, settings,
     n_cycles)`` compiles ``run``'s program for these shapes ahead (``runner.Batch.prepare``)."""
 

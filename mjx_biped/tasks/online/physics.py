@@ -70,10 +70,10 @@ class Physics(NamedTuple):
       gravity: ``gravity(p) -> [3]`` gravity in the floor's frame.
       restart: ``restart(data) -> [n]``: what restarts the physics exactly (time, qpos, qvel, warm start) as
         one flat vector, for the records (``decode`` reads it back).
-      initial: ``initial(p [R]) -> data [R]``, ``init`` of a batch made outside any program, where ``init`` calls
-        back to the host (native: there, in NumPy, the same bits): a program that holds a callback is not kept
-        in the persistent compilation cache, so every run would compile ``env.make``'s init again (~3 s).
-        None where ``init`` traces into the program (MJX).
+      initial: ``initial(p [R]) -> data [R]``: ``vmap(init)`` of a concrete batch, made on the host (MuJoCo, the
+        same bits as ``init``'s callback), so that ``env.make``'s init program holds no callback and the
+        persistent compilation cache keeps it (~2.5 s of compile a run); None for MJX, whose ``init`` traces
+        into the program.
     """
 
     name: str
@@ -269,7 +269,7 @@ def make_native(m: mujoco.MjModel, threads: int | None = None, ffi: bool = True)
     return Physics(name="native", init=init, step=step, sensed=lambda d: (d.sensordata, d.qpos),
                    gravity=lambda p: gravity(p.tilt, g),
                    restart=lambda d: jnp.concatenate([d.state, d.warmstart]),  # (time, qpos, qvel), warm start
-                   initial=lambda p: host_init(np.asarray(p.tilt), np.asarray(p.added_mass)))
+                   initial=lambda p: host_init(np.asarray(p.tilt, np.float32), np.asarray(p.added_mass, np.float32)))
 
 
 def make(name: str, m: mujoco.MjModel | None = None) -> Physics:
