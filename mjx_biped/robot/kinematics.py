@@ -172,11 +172,14 @@ def make_com(m: mujoco.MjModel, support: str = "left") -> Callable[[jax.Array], 
         centre is the frame's origin.
 
     Returns:
-      A pure, jittable, vmappable function of postures ``[..., 20]`` (the 20-vector
+      A pure, jitted, vmappable function of postures ``[..., 20]`` (the 20-vector
       of ``model.DOF_NAMES``; the welded waist/neck slots are ignored) returning
       the COM ``[..., 3]`` (x, y in the support plane; z the height above the sole).
+      Jitted so that its trace is kept: the programs that call it (the online
+      init and loop, each SA energy in them) trace the FK once, not once each
+      (~0.2 s a trace); XLA inlines it, the same bits.
     """
-    return make_geometry(m, support, geoms=False)
+    return jax.jit(make_geometry(m, support, geoms=False))
 
 
 def make_geometry(m: mujoco.MjModel, support: str = "left", geoms: bool = True) -> Callable[[jax.Array], jax.Array]:
