@@ -48,7 +48,7 @@ def test_the_memory_check_measures_the_batch_that_is_allocated():
 def test_a_native_runs_init_is_a_program_the_compilation_cache_keeps(tmp_path):
     """A native batch's initial states are made on the host, so ``online.init``'s program holds no callback,
     and a run writes it to the persistent compilation cache (JAX keeps no program with a callback): the next
-    run loads it (~3 s of compile at the default job's size)."""
+    run loads it (~2.5 s of compile at the default job's size)."""
     code = ("from mjx_biped.engine import compilation; compilation.use_cache()\n"
             "from mjx_biped.tasks.online import env, training\n"
             f"config = training.{CONFIG!r}\n"

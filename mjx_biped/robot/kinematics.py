@@ -175,11 +175,8 @@ def make_com(m: mujoco.MjModel, support: str = "left") -> Callable[[jax.Array], 
       A pure, jitted, vmappable function of postures ``[..., 20]`` (the 20-vector
       of ``model.DOF_NAMES``; the welded waist/neck slots are ignored) returning
       the COM ``[..., 3]`` (x, y in the support plane; z the height above the sole).
-      Jitted so that its trace is kept: the programs that call it (the online
-      init and loop, each SA energy in them) trace the FK once, not once each
-      (~0.2 s a trace); XLA inlines it, the same bits.
     """
-    return jax.jit(make_geometry(m, support, geoms=False))
+    return make_geometry(m, support, geoms=False)
 
 
 def make_geometry(m: mujoco.MjModel, support: str = "left", geoms: bool = True) -> Callable[[jax.Array], jax.Array]:
@@ -189,7 +186,10 @@ def make_geometry(m: mujoco.MjModel, support: str = "left", geoms: bool = True) 
     ``(com [..., 3], lowest [..., G])``: for each of the G geoms of the robot
     (``robot_geoms``; boxes and spheres), the height of its lowest point above
     the support sole's plane (m; negative: below the floor when that sole is
-    flat on it).  Without, the COM alone, as ``make_com``.
+    flat on it).  Without, the COM alone, as ``make_com``.  Jitted so that its
+    trace is kept: the programs that call it (the online init and loop, each
+    SA energy in them) trace the FK once, not once each (~0.2 s a trace); XLA
+    inlines it, the same bits.
     """
     b, slot_of_joint = _checked(m, support)
     mass = m.body_mass / m.body_subtreemass[b.root_body]
@@ -212,7 +212,7 @@ def make_geometry(m: mujoco.MjModel, support: str = "left", geoms: bool = True) 
         up = tuple(r_sole[i][2] for i in range(3))  # the sole's z axis in the root frame
         return com, _stack([_lowest(m, g, rot, pos, p_sole, up) for g in ids], postures)
 
-    return geometry
+    return jax.jit(geometry)
 
 
 def robot_geoms(m: mujoco.MjModel) -> np.ndarray:

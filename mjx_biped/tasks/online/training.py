@@ -62,6 +62,11 @@ def init_robots(config: OnlineConfig, online: env.Online, settings: task.Setting
     return online.init(robot_keys(config.seed, settings.delta_c.shape[0]), settings)
 
 
+def robot_shapes(config: OnlineConfig, online: env.Online, settings: task.Settings) -> env.Robot:
+    """``init_robots``' shapes (``Online.shapes``): nothing allocated, the trace its call reuses."""
+    return online.shapes(robot_keys(config.seed, settings.delta_c.shape[0]), settings)
+
+
 def batch_settings(config: OnlineConfig) -> task.Settings:
     """``config.settings()`` as one compiled program (op by op it compiles ~20), on the host: the loop's first
     placement then slices NumPy arrays onto the devices instead of compiling a reshard for each leaf."""
@@ -77,7 +82,7 @@ def abstract_batch(config: OnlineConfig, online: env.Online) -> tuple[env.Robot,
     one = jax.eval_shape(dataclasses.replace(config, chains=1).settings)  # [groups, ...]
     n = config.chains * len(config.groups())
     settings = jax.tree.map(lambda x: jax.ShapeDtypeStruct((n, *x.shape[1:]), x.dtype), one)
-    return online.shapes(robot_keys(config.seed, n), settings), settings
+    return robot_shapes(config, online, settings), settings
 
 
 def robot_bytes(config: OnlineConfig, online: env.Online) -> float:
@@ -117,7 +122,7 @@ def load_config(run_dir: pathlib.Path) -> OnlineConfig:
 def restore(run_dir: pathlib.Path, config: OnlineConfig, online: env.Online,
             settings: task.Settings, step: int | None = None) -> tuple[env.Robot, int]:
     """The robots of checkpoint ``step`` (default: the latest) of a run, and its cycle."""
-    abstract = jax.eval_shape(_on_disk, online.shapes(robot_keys(config.seed, settings.delta_c.shape[0]), settings), 0)
+    abstract = jax.eval_shape(_on_disk, robot_shapes(config, online, settings), 0)
     with run_directory(run_dir).checkpoints(create=False) as ckpt:
         disk = ckpt.restore(abstract, step)
     return disk["robots"], int(disk["cycle"])
